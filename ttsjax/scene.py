@@ -1,0 +1,330 @@
+"""Scenes: static obstacle geometry of one map, its file format, validation and MJCF export.
+
+A scene is a flat list of primitive geoms on a ground plane at z = 0. Geom types use MuJoCo's `mjtGeom`
+numbering and size conventions, so a scene exports one-to-one to MJCF and MuJoCo C can serve as the
+independent reference for depth and collisions:
+
+    sphere   (type 2): size = (radius, 0, 0)
+    capsule  (type 3): size = (radius, half-length of the cylinder part, 0), axis = local z
+    cylinder (type 5): size = (radius, half-height, 0), axis = local z
+    box      (type 6): size = (half-x, half-y, half-z)
+
+Orientation is a unit quaternion (w, x, y, z), MuJoCo's convention. Units: metres.
+
+File format (`scenes/maps/<name>.json`, documented in `docs/formats.md`)::
+
+    {"format": "ttsjax.scene/1", "name": "downtown_0", "style": "downtown",
+     "extent": [xmin, ymin, xmax, ymax],
+     "geoms": [{"type": "box", "pos": [x, y, z], "size": [hx, hy, hz],
+                "quat": [w, x, y, z], "rgba": [r, g, b, a], "category": "building"}, ...]}
+
+`quat` and `rgba` are optional (identity and the category's default colour).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+SCENE_FORMAT = "ttsjax.scene/1"
+
+GEOM_TYPES = {"sphere": 2, "capsule": 3, "cylinder": 5, "box": 6}
+GEOM_NAMES = {v: k for k, v in GEOM_TYPES.items()}
+
+# Semantic categories of geoms; `target` and `distractor` are added per episode, never stored in a map.
+CATEGORIES = (
+    "building",
+    "tree",
+    "pole",
+    "furniture",
+    "vehicle",
+    "wall",
+    "misc",
+    "target",
+    "distractor",
+)
+CATEGORY_RGBA = {
+    "building": (0.62, 0.6, 0.57, 1.0),
+    "tree": (0.2, 0.45, 0.15, 1.0),
+    "pole": (0.35, 0.35, 0.38, 1.0),
+    "furniture": (0.45, 0.3, 0.2, 1.0),
+    "vehicle": (0.2, 0.3, 0.6, 1.0),
+    "wall": (0.55, 0.5, 0.45, 1.0),
+    "misc": (0.5, 0.5, 0.5, 1.0),
+    "target": (1.0, 0.0, 0.0, 1.0),
+    "distractor": (1.0, 0.0, 0.0, 1.0),
+}
+
+
+class SceneFormatError(ValueError):
+    """A scene (or episode) file is malformed. The message names the file, the field and the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Geoms:
+    """A set of G primitive geoms (host-side NumPy arrays).
+
+    Attributes:
+      type: (G,) int32 MuJoCo geom type (2 sphere, 3 capsule, 5 cylinder, 6 box).
+      pos: (G, 3) float centre, metres.
+      quat: (G, 4) float unit quaternion (w, x, y, z).
+      size: (G, 3) float MuJoCo size parameters, metres.
+      rgba: (G, 4) float colour.
+      category: (G,) int32 index into `CATEGORIES`.
+    """
+
+    type: np.ndarray
+    pos: np.ndarray
+    quat: np.ndarray
+    size: np.ndarray
+    rgba: np.ndarray
+    category: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.type.shape[0])
+
+    @staticmethod
+    def empty() -> "Geoms":
+        return Geoms(
+            type=np.zeros((0,), np.int32),
+            pos=np.zeros((0, 3)),
+            quat=np.zeros((0, 4)),
+            size=np.zeros((0, 3)),
+            rgba=np.zeros((0, 4)),
+            category=np.zeros((0,), np.int32),
+        )
+
+    @staticmethod
+    def concatenate(parts: Sequence["Geoms"]) -> "Geoms":
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return Geoms.empty()
+        return Geoms(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                        for f in dataclasses.fields(Geoms)})
+
+    def select(self, index) -> "Geoms":
+        return Geoms(**{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(Geoms)})
+
+    def rotation_matrices(self) -> np.ndarray:
+        """(G, 3, 3) local-to-world rotation matrices."""
+        return quat_to_mat(self.quat)
+
+    def bounding_radius(self) -> np.ndarray:
+        """(G,) radius of a sphere about `pos` that contains each geom (exact for culling)."""
+        s = self.size
+        r = np.where(self.type == 6, np.linalg.norm(s, axis=-1), s[:, 0])
+        r = np.where(self.type == 5, np.hypot(s[:, 0], s[:, 1]), r)
+        r = np.where(self.type == 3, s[:, 0] + s[:, 1], r)
+        return r
+
+    def validate(self, where: str = "geoms") -> None:
+        g = len(self)
+        for name, shape in (("pos", (g, 3)), ("quat", (g, 4)), ("size", (g, 3)), ("rgba", (g, 4)),
+                            ("category", (g,)), ("type", (g,))):
+            arr = getattr(self, name)
+            if arr.shape != shape:
+                raise SceneFormatError(f"{where}: field '{name}' has shape {arr.shape}, expected {shape}")
+            if not np.all(np.isfinite(arr)):
+                i = int(np.argwhere(~np.isfinite(arr).reshape(g, -1).all(-1))[0, 0])
+                raise SceneFormatError(f"{where}[{i}]: field '{name}' is not finite")
+        bad = ~np.isin(self.type, list(GEOM_NAMES))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise SceneFormatError(f"{where}[{i}]: field 'type' = {self.type[i]} is not one of {sorted(GEOM_NAMES)}")
+        need = np.where(self.type == 6, 3, np.where(self.type == 2, 1, 2))
+        pos_sizes = self.size > 0
+        ok = np.where(need == 3, pos_sizes.all(-1), np.where(need == 1, pos_sizes[:, 0], pos_sizes[:, :2].all(-1)))
+        if not ok.all():
+            i = int(np.argmin(ok))
+            raise SceneFormatError(f"{where}[{i}]: field 'size' = {self.size[i].tolist()} must be positive "
+                                   f"for a {GEOM_NAMES[int(self.type[i])]}")
+        norms = np.linalg.norm(self.quat, axis=-1)
+        if g and np.abs(norms - 1).max() > 1e-3:
+            i = int(np.argmax(np.abs(norms - 1)))
+            raise SceneFormatError(f"{where}[{i}]: field 'quat' has norm {norms[i]:.4f}, expected a unit quaternion")
+        if ((self.category < 0) | (self.category >= len(CATEGORIES))).any():
+            raise SceneFormatError(f"{where}: field 'category' out of range")
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """One map: its name, style, extent (xmin, ymin, xmax, ymax) in metres and its static geoms."""
+
+    name: str
+    style: str
+    extent: tuple[float, float, float, float]
+    geoms: Geoms
+    source: str = "procedural"
+
+    def validate(self, where: str | None = None) -> None:
+        where = where or f"scene '{self.name}'"
+        x0, y0, x1, y1 = self.extent
+        if not (x1 > x0 and y1 > y0):
+            raise SceneFormatError(f"{where}: field 'extent' = {list(self.extent)} must have xmax > xmin, ymax > ymin")
+        self.geoms.validate(f"{where}: geoms")
+
+    def to_dict(self) -> dict:
+        g = self.geoms
+        geoms = []
+        for i in range(len(g)):
+            item = {
+                "type": GEOM_NAMES[int(g.type[i])],
+                "pos": _round(g.pos[i]),
+                "size": _round(g.size[i]),
+                "category": CATEGORIES[int(g.category[i])],
+            }
+            if not np.allclose(g.quat[i], (1, 0, 0, 0)):
+                item["quat"] = _round(g.quat[i], 6)
+            if not np.allclose(g.rgba[i], CATEGORY_RGBA[item["category"]]):
+                item["rgba"] = _round(g.rgba[i], 3)
+            geoms.append(item)
+        return {"format": SCENE_FORMAT, "name": self.name, "style": self.style, "source": self.source,
+                "extent": [float(v) for v in self.extent], "geoms": geoms}
+
+    @staticmethod
+    def from_dict(d: dict, where: str = "<scene>") -> "Scene":
+        if not isinstance(d, dict):
+            raise SceneFormatError(f"{where}: top level must be a JSON object")
+        if d.get("format") != SCENE_FORMAT:
+            raise SceneFormatError(f"{where}: field 'format' = {d.get('format')!r}, expected {SCENE_FORMAT!r}")
+        for key in ("name", "style", "extent", "geoms"):
+            if key not in d:
+                raise SceneFormatError(f"{where}: missing field '{key}'")
+        extent = d["extent"]
+        if not (isinstance(extent, list) and len(extent) == 4 and all(_is_number(v) for v in extent)):
+            raise SceneFormatError(f"{where}: field 'extent' must be a list of 4 numbers [xmin, ymin, xmax, ymax]")
+        items = d["geoms"]
+        if not isinstance(items, list):
+            raise SceneFormatError(f"{where}: field 'geoms' must be a list")
+        cols = {k: [] for k in ("type", "pos", "quat", "size", "rgba", "category")}
+        for i, item in enumerate(items):
+            at = f"{where}: geoms[{i}]"
+            if not isinstance(item, dict):
+                raise SceneFormatError(f"{at}: must be an object")
+            t = item.get("type")
+            if t not in GEOM_TYPES:
+                raise SceneFormatError(f"{at}: field 'type' = {t!r} is not one of {sorted(GEOM_TYPES)}")
+            cat = item.get("category", "misc")
+            if cat not in CATEGORIES:
+                raise SceneFormatError(f"{at}: field 'category' = {cat!r} is not one of {list(CATEGORIES)}")
+            cols["type"].append(GEOM_TYPES[t])
+            cols["category"].append(CATEGORIES.index(cat))
+            for key, n, default in (("pos", 3, None), ("size", 3, None), ("quat", 4, (1.0, 0, 0, 0)),
+                                    ("rgba", 4, CATEGORY_RGBA[cat])):
+                v = item.get(key, default)
+                if v is None:
+                    raise SceneFormatError(f"{at}: missing field '{key}'")
+                if key == "size" and isinstance(v, list) and 1 <= len(v) < 3:
+                    v = list(v) + [0.0] * (3 - len(v))
+                if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v)):
+                    raise SceneFormatError(f"{at}: field '{key}' must be a list of {n} numbers, got {v!r}")
+                cols[key].append([float(x) for x in v])
+        geoms = Geoms(
+            type=np.asarray(cols["type"], np.int32).reshape(-1),
+            pos=np.asarray(cols["pos"], float).reshape(-1, 3),
+            quat=np.asarray(cols["quat"], float).reshape(-1, 4),
+            size=np.asarray(cols["size"], float).reshape(-1, 3),
+            rgba=np.asarray(cols["rgba"], float).reshape(-1, 4),
+            category=np.asarray(cols["category"], np.int32).reshape(-1),
+        )
+        scene = Scene(name=str(d["name"]), style=str(d["style"]), extent=tuple(float(v) for v in extent),
+                      geoms=geoms, source=str(d.get("source", "procedural")))
+        scene.validate(where)
+        return scene
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _round(a, nd: int = 4) -> list:
+    return [round(float(x), nd) for x in a]
+
+
+def save_scene(scene: Scene, path: str | os.PathLike) -> None:
+    """Write a scene file atomically (write to a temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(scene.to_dict(), separators=(",", ":")))
+    os.replace(tmp, path)
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read and validate a scene file; a malformed file raises `SceneFormatError` naming file and field."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SceneFormatError(f"{path}: no such scene file") from None
+    except json.JSONDecodeError as e:
+        raise SceneFormatError(f"{path}: not valid JSON ({e})") from None
+    return Scene.from_dict(d, where=str(path))
+
+
+def quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(quat, float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def yaw_quat(yaw) -> np.ndarray:
+    """(...,) yaw angles (radians, about +z) -> (..., 4) quaternions."""
+    yaw = np.asarray(yaw, float)
+    return np.stack([np.cos(yaw / 2), np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2)], -1)
+
+
+def geoms_to_mjcf_xml(geoms: Geoms, prefix: str = "g") -> str:
+    """MJCF `<geom>` lines for the worldbody. Obstacles collide with the UAV (contype/conaffinity 1)."""
+    lines = []
+    for i in range(len(geoms)):
+        t = GEOM_NAMES[int(geoms.type[i])]
+        n = {"sphere": 1, "capsule": 2, "cylinder": 2, "box": 3}[t]
+        size = " ".join(f"{v:.6g}" for v in geoms.size[i][:n])
+        pos = " ".join(f"{v:.6g}" for v in geoms.pos[i])
+        quat = " ".join(f"{v:.6g}" for v in geoms.quat[i])
+        rgba = " ".join(f"{v:.4g}" for v in geoms.rgba[i])
+        cat = CATEGORIES[int(geoms.category[i])]
+        lines.append(f'    <geom name="{prefix}{i}_{cat}" type="{t}" size="{size}" pos="{pos}" quat="{quat}" '
+                     f'rgba="{rgba}" group="1"/>')
+    return "\n".join(lines)
+
+
+def scene_to_mjcf(scene: Scene, extra: Geoms | None = None, uav_xml: str = "", ground_size: float | None = None,
+                  model_name: str | None = None) -> str:
+    """A complete MJCF document: ground plane, the scene's geoms, optional extra geoms (episode objects)
+    and an optional UAV body (`uav_xml`, a `<body>` element placed in the worldbody)."""
+    x0, y0, x1, y1 = scene.extent
+    half = ground_size or 0.5 * max(x1 - x0, y1 - y0) + 50.0
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    body = geoms_to_mjcf_xml(scene.geoms, "g")
+    if extra is not None and len(extra):
+        body += "\n" + geoms_to_mjcf_xml(extra, "o")
+    return f"""<mujoco model="{model_name or scene.name}">
+  <compiler angle="radian"/>
+  <option timestep="0.01" gravity="0 0 -9.81"/>
+  <visual><global offwidth="1024" offheight="1024"/><map zfar="2000"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.32 0.34 0.3" rgb2="0.3 0.32 0.28"/>
+    <material name="ground" texture="grid" texrepeat="200 200"/>
+  </asset>
+  <worldbody>
+    <light directional="true" pos="0 0 500" dir="0.3 0.2 -1" diffuse="0.8 0.8 0.8"/>
+    <geom name="ground" type="plane" size="{half:.6g} {half:.6g} 1" pos="{cx:.6g} {cy:.6g} 0" material="ground" group="0"/>
+{body}
+{uav_xml}
+  </worldbody>
+</mujoco>
+"""
