@@ -1,0 +1,185 @@
+"""The scorer against a plain NumPy version of the published formula, and hand-built cases with known answers."""
+
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ttsjax import scoring
+
+
+def reference_score(cands, pos, goal, depth, w=(0.5, 0.3, 0.2), alpha=10.0, roi=0.5):
+    """The paper's formula written plainly, one candidate at a time (single decision)."""
+    k, h, wd = depth.shape
+    r0, r1 = int(round(h * (1 - roi) / 2)), int(round(h * (1 + roi) / 2))
+    c0, c1 = int(round(wd * (1 - roi) / 2)), int(round(wd * (1 + roi) / 2))
+    d_safe = min(float(depth[v, r0:r1, c0:c1].min()) for v in range(k))
+    s_obs = math.log(d_safe + 1)
+    out = []
+    for c in cands:
+        vc, vt = c - pos, goal - pos
+        cos = float(np.dot(vc, vt) / (np.linalg.norm(vc) * np.linalg.norm(vt)))
+        s_tar = (cos + 1) / 2
+        s_prog = math.tanh(np.linalg.norm(vc) / alpha)
+        out.append((w[0] * s_obs + w[1] * s_tar + w[2] * s_prog, s_obs, s_tar, s_prog))
+    return np.array(out)
+
+
+def test_matches_numpy_reference_on_random_inputs():
+    rng = np.random.default_rng(0)
+    B, N = 64, 8
+    cands = rng.normal(0, 8, (B, N, 3))
+    pos = rng.normal(0, 3, (B, 3))
+    goal = rng.normal(0, 60, (B, 3))
+    depth = rng.uniform(0.5, 100, (B, 5, 16, 16))
+    w = rng.dirichlet(np.ones(3), B)
+    alpha = rng.uniform(1, 50, B)
+    t = jax.jit(scoring.score)(cands, pos, goal, depth, weights=w, alpha=alpha)
+    for b in range(B):
+        ref = reference_score(cands[b], pos[b], goal[b], depth[b], w[b], alpha[b])
+        np.testing.assert_allclose(t.total[b], ref[:, 0], rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(t.safety[b], ref[:, 1], rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(t.alignment[b], ref[:, 2], rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(t.progress[b], ref[:, 3], rtol=2e-5, atol=2e-5)
+        sel = scoring.select(cands[b], pos[b], goal[b], depth[b], weights=w[b], alpha=alpha[b])
+        assert int(sel.index) == int(np.argmax(ref[:, 0]))
+        np.testing.assert_allclose(sel.waypoint, cands[b, int(np.argmax(ref[:, 0]))], rtol=1e-6)
+
+
+def test_roi_is_the_baselines_central_128_of_256():
+    mask = np.asarray(scoring.roi_mask(256, 256, 0.5))
+    rows = np.where(mask.any(1))[0]
+    assert rows.min() == 64 and rows.max() == 191 and mask.sum() == 128 * 128
+    depth = np.full((5, 256, 256), 80.0)
+    depth[2, 63, 100] = 1.0     # just outside the RoI: ignored
+    depth[3, 64, 64] = 7.0      # the RoI's corner: counted
+    assert float(scoring.paper_clearance(depth, 0.5)) == 7.0
+
+
+def test_any_leading_shape_and_traced_sweeps_do_not_recompile():
+    rng = np.random.default_rng(1)
+    cands = rng.normal(0, 5, (2, 3, 4, 3))
+    pos, goal = np.zeros((2, 3, 3)), np.ones((2, 3, 3)) * 30
+    depth = rng.uniform(1, 100, (2, 3, 5, 8, 8))
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def f(w, a, r):
+        return scoring.score(cands, pos, goal, depth, weights=w, alpha=a, roi=r).total
+
+    out = [f(jnp.array(w, jnp.float32), jnp.float32(a), jnp.float32(r))
+           for w, a, r in [((0.5, 0.3, 0.2), 10, 0.5), ((0.1, 0.1, 0.8), 3, 0.25), ((1, 0, 0), 50, 1.0)]]
+    assert out[0].shape == (2, 3, 4)
+    assert not np.allclose(out[0], out[1])
+    # A grid of configurations as a batch axis: weights (C, 1, 1, 3) broadcast against the (2, 3) episodes.
+    grid = rng.dirichlet(np.ones(3), 7)[:, None, None, :]
+    t = scoring.score(cands, pos, goal, depth, weights=grid)
+    assert t.total.shape == (7, 2, 3, 4)
+    ref = scoring.score(cands, pos, goal, depth, weights=grid[3, 0, 0])
+    np.testing.assert_allclose(t.total[3], ref.total, rtol=1e-6)
+
+
+def test_grad_flows_to_weights_and_alpha():
+    rng = np.random.default_rng(2)
+    cands, pos, goal = rng.normal(0, 5, (4, 3)), np.zeros(3), np.array([20.0, 5, 0])
+    depth = rng.uniform(1, 100, (5, 8, 8))
+
+    def soft_choice(w, a):
+        t = scoring.score(cands, pos, goal, depth, weights=w, alpha=a).total
+        return jnp.sum(jax.nn.softmax(t * 5) * jnp.arange(4.0))
+
+    gw, ga = jax.grad(soft_choice, argnums=(0, 1))(jnp.array([0.5, 0.3, 0.2]), 10.0)
+    assert np.all(np.isfinite(gw)) and np.isfinite(ga) and np.abs(gw).sum() > 0
+
+
+def test_degenerate_inputs_have_defined_results():
+    depth = np.full((5, 8, 8), 50.0)
+    pos = np.zeros(3)
+    cands = np.array([[0, 0, 0], [np.nan, 0, 0], [np.inf, 1, 1], [10, 0, 0]], float)
+    t = scoring.score(cands, pos, np.array([100.0, 0, 0]), depth)
+    assert np.all(np.isfinite(t.total))
+    assert float(t.alignment[0]) == 0.5 and float(t.progress[0]) == 0.0       # zero-length candidate
+    assert float(t.total[1]) == scoring.INVALID_SCORE == float(t.total[2])    # non-finite candidates
+    assert int(scoring.select(cands, pos, np.array([100.0, 0, 0]), depth).index) == 3
+    # Goal unknown (NaN) or reached: alignment neutral for every candidate.
+    t = scoring.score(cands[[0, 3]], pos, np.array([np.nan, 0, 0]), depth)
+    np.testing.assert_array_equal(t.alignment, [0.5, 0.5])
+    # Depth: NaN counts as 0 m, +inf as max depth, no pixels at all as max depth.
+    bad = depth.copy()
+    bad[0, 4, 4] = np.nan
+    assert float(scoring.score(cands[[3]], pos, pos + 1, bad).clearance[0]) == 0.0
+    bad[0, 4, 4] = np.inf
+    assert float(scoring.score(cands[[3]], pos, pos + 1, bad).clearance[0]) == 50.0
+    empty = scoring.score(cands[[3]], pos, pos + 1, np.zeros((0, 8, 8)))
+    assert float(empty.clearance[0]) == 100.0 and np.isfinite(empty.total).all()
+    # An entirely non-finite position: every candidate invalid, no NaN.
+    t = scoring.score(cands, np.array([np.nan, 0, 0]), np.ones(3), depth)
+    assert np.all(t.total == scoring.INVALID_SCORE)
+
+
+def test_invalid_mode_names_are_rejected():
+    with pytest.raises(ValueError, match="corridor"):
+        scoring.score(np.zeros((1, 3)), np.zeros(3), np.ones(3), np.ones((5, 4, 4)), safety="nope")
+    with pytest.raises(ValueError, match="bearing"):
+        scoring.score(np.zeros((1, 3)), np.zeros(3), np.ones(3), np.ones((5, 4, 4)), goal_mode="nope")
+
+
+def front_camera():
+    """A camera at the origin looking along +x (MuJoCo convention: -z forward, +x right, +y up)."""
+    mat = np.array([[0, 0, -1], [-1, 0, 0], [0, 1, 0]], float)   # columns: right=-y, up=+z, back=-x
+    return np.zeros(3), mat
+
+
+def wall_depth(mat, wall_x, res=32, fovy=90.0):
+    """Perspective depth of the plane x = wall_x seen by a camera at the origin, per pixel centre."""
+    t = math.tan(math.radians(fovy) / 2)
+    j, i = np.meshgrid(np.arange(res), np.arange(res))
+    d = np.stack([((j + 0.5) / res * 2 - 1) * t, (1 - (i + 0.5) / res * 2) * t, -np.ones_like(j, float)], -1)
+    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
+    world = d @ mat.T
+    return np.where(world[..., 0] > 0, np.minimum(wall_x / np.maximum(world[..., 0], 1e-9), 100.0), 100.0)
+
+
+def test_corridor_ranks_the_candidate_through_the_wall_last():
+    cam_pos, mat = front_camera()
+    depth = wall_depth(mat, 10.0)[None]
+    cands = np.array([[5.0, 0, 0], [8.0, 1, 0], [15.0, 0, 0], [12.0, -3, 1]])   # the last two pass the wall
+    goal = np.array([40.0, 0, 0])
+    t = scoring.score(cands, np.zeros(3), goal, depth, safety="corridor", cam_pos=cam_pos[None],
+                      cam_mat=mat[None], fovy=90.0)
+    clear = np.asarray(t.clearance)
+    np.testing.assert_allclose(clear[0], 5.0, atol=0.4)     # 5 m of free space left in front of the wall
+    assert clear[2] < 0 and clear[3] < 0 and clear[1] > 0
+    order = np.argsort(-np.asarray(t.total))
+    assert set(order[-2:]) == {2, 3}
+    # The paper's safety term cannot tell them apart: it is the same number for every candidate.
+    p = scoring.score(cands, np.zeros(3), goal, depth)
+    assert np.ptp(np.asarray(p.safety)) == 0
+    assert int(np.argmax(p.total)) == 2                      # and so it picks the longest step, through the wall
+
+
+def test_corridor_ignores_points_no_camera_sees():
+    cam_pos, mat = front_camera()
+    depth = wall_depth(mat, 10.0)[None]
+    t = scoring.score(np.array([[0.0, 0, 20]]), np.zeros(3), np.ones(3), depth, safety="corridor",
+                      cam_pos=cam_pos[None], cam_mat=mat[None])
+    assert float(t.clearance[0]) == 100.0
+
+
+def test_bearing_goal_mode_uses_a_direction():
+    depth = np.full((5, 4, 4), 50.0)
+    pos = np.array([3.0, 3, 0])
+    cands = pos + np.array([[10.0, 0, 0], [0, 10.0, 0]])
+    t = scoring.score(cands, pos, np.array([0.0, 1, 0]), depth, goal_mode="bearing")
+    np.testing.assert_allclose(t.alignment, [0.5, 1.0], atol=1e-6)
+
+
+def test_noisy_goal_noise_model():
+    key = jax.random.PRNGKey(0)
+    target = np.tile([100.0, 0, 0], (20000, 1))
+    est = np.asarray(scoring.noisy_goal(key, target, np.zeros(3), sigma_abs=2.0, sigma_rel=0.1))
+    np.testing.assert_allclose(est.std(0), 12.0, rtol=0.05)
+    np.testing.assert_allclose(est.mean(0), [100, 0, 0], atol=0.5)
