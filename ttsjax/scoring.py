@@ -106,6 +106,28 @@ def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 1
     return jnp.min(jnp.where(mask, depth, max_depth), axis=(-3, -2, -1))
 
 
+def project_points(points, cam_pos, cam_mat, fovy, height: int, width: int):
+    """Project world points `(..., 3)` into K pinhole views.
+
+    cam_pos (K, 3), cam_mat (K, 3, 3) camera-to-world (MuJoCo: looks along -z, +x right, +y up), fovy (K,) or
+    scalar vertical field of view in degrees. Returns `row, col` (..., K) int32 (clipped into the image),
+    `seen` (..., K) bool (in front of the camera and inside the image) and `dist` (..., K) the distance from
+    each camera to the point, i.e. the perspective depth the point would have in that view.
+    """
+    k = cam_pos.shape[0]
+    rel = points[..., None, :] - cam_pos                                        # (..., K, 3)
+    local = jnp.einsum("...kj,kji->...ki", rel, cam_mat)                        # R^T (q - c)
+    forward = -local[..., 2]
+    tan_half = jnp.tan(jnp.deg2rad(jnp.broadcast_to(jnp.asarray(fovy, jnp.float32), (k,))) / 2)
+    safe_fwd = jnp.where(forward > _EPS, forward, 1.0)
+    x = local[..., 0] / safe_fwd / (tan_half * (width / height))               # in [-1, 1] inside the image
+    y = local[..., 1] / safe_fwd / tan_half
+    col = jnp.floor((x + 1) / 2 * width).astype(jnp.int32)
+    row = jnp.floor((1 - y) / 2 * height).astype(jnp.int32)
+    seen = (forward > _EPS) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    return jnp.clip(row, 0, height - 1), jnp.clip(col, 0, width - 1), seen, _safe_norm(rel)
+
+
 def corridor_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, *, samples: int = 16,
                        max_depth: float = 100.0) -> jax.Array:
     """Clearance `(N,)` along each segment position -> candidate, read from one decision's depth views.
@@ -119,20 +141,8 @@ def corridor_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, *, s
     depth = clean_depth(depth, max_depth)
     t = jnp.arange(1, samples + 1) / samples                                    # (S,)
     q = position + t[:, None, None] * (candidates - position)[None]             # (S, N, 3)
-    rel = q[:, :, None, :] - cam_pos                                            # (S, N, K, 3)
-    local = jnp.einsum("snkj,kji->snki", rel, cam_mat)                          # R^T (q - c)
-    forward = -local[..., 2]
-    tan_half = jnp.tan(jnp.deg2rad(jnp.broadcast_to(jnp.asarray(fovy, float), (k,))) / 2)
-    safe_fwd = jnp.where(forward > _EPS, forward, 1.0)
-    x = local[..., 0] / safe_fwd / (tan_half * (w / h))                         # in [-1, 1] inside the image
-    y = local[..., 1] / safe_fwd / tan_half
-    col = jnp.floor((x + 1) / 2 * w).astype(jnp.int32)
-    row = jnp.floor((1 - y) / 2 * h).astype(jnp.int32)
-    seen = (forward > _EPS) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    flat = depth.reshape(k, h * w)
-    idx = jnp.clip(row, 0, h - 1) * w + jnp.clip(col, 0, w - 1)                 # (S, N, K)
-    observed = flat[jnp.arange(k), idx]                                         # (S, N, K)
-    dist = _safe_norm(rel)
+    row, col, seen, dist = project_points(q, cam_pos, cam_mat, fovy, h, w)       # (S, N, K)
+    observed = depth.reshape(k, h * w)[jnp.arange(k), row * w + col]
     margin = jnp.where(seen, observed - dist, max_depth)
     return jnp.min(margin, axis=(0, 2))
 

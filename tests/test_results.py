@@ -1,0 +1,174 @@
+"""The results folder: round trip, atomic writes, resume, config checks, columns."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from test_metrics import random_records
+
+from ttsjax import metrics as M
+from ttsjax import results as R
+
+CONFIG = {"proposer": "surrogate", "par": 3, "ser": 2, "weights": [0.5, 0.3, 0.2], "seed": 0, "notes": "x"}
+RECORDS = random_records(30, seed=11)
+
+
+def decisions_for(records, rounds=2, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for r in records:
+        for step, w in enumerate(r.waypoints):
+            out.append(R.DecisionRecord(
+                episode_id=r.episode_id, step=step, position=r.path[min(step, len(r.path) - 1)],
+                candidates=rng.normal(size=(rounds, n, 3)), scores={t: rng.random(n) for t in R.SCORE_TERMS},
+                chosen=int(rng.integers(n)), waypoint=w, tokens=int(rng.integers(100)),
+                stop=step == r.stop_index))
+    return out
+
+
+def write_run(out, records=RECORDS, batch=10, **kw):
+    w = R.RunWriter(out, CONFIG, False, bootstrap=200, **kw)
+    for i in range(0, len(records), batch):
+        w.append(records[i : i + batch], decisions_for(records[i : i + batch]))
+    return w
+
+
+def test_round_trip_and_columns(tmp_path):
+    write_run(tmp_path).finalize()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "config.json", "decisions", "decisions.parquet", "episodes", "episodes.parquet", "metrics.json"]
+    assert not list((tmp_path / "episodes").iterdir()) and not list((tmp_path / "decisions").iterdir())
+    eps, dec, metrics = R.read_run(tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text()) == CONFIG
+    for col in ("episode_id", "split", "difficulty", "success", "oracle_success", "collision", "termination",
+                "ne", "spl", "tokens", "decisions", "target", "path", "waypoints", "reference_path",
+                "stop_index", "stop_position", "reference_length"):
+        assert col in eps.column_names, col
+    for col in ("episode_id", "step", "position", "candidates", "score_total", "score_safety",
+                "score_alignment", "score_progress", "chosen", "waypoint", "tokens"):
+        assert col in dec.column_names, col
+    assert eps.num_rows == len(RECORDS) and dec.num_rows == sum(len(r.waypoints) for r in RECORDS)
+    back = R.records_from_table(eps)
+    for a, b in zip(RECORDS, back, strict=True):
+        for f in ("path", "waypoints", "reference_path", "target"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+        assert (a.episode_id, a.stop_index, a.termination, a.collision) == (
+            b.episode_id, b.stop_index, b.termination, b.collision)
+    expect = M.compute_metrics(RECORDS, bootstrap=200)
+    assert M.compute_metrics(back, bootstrap=200) == expect
+    assert metrics == json.loads(json.dumps(expect))
+    assert metrics["all"]["SR"] == pytest.approx(100 * np.mean(eps.column("success").to_numpy()))
+    row = dec.slice(0, 1).to_pylist()[0]
+    first = decisions_for(RECORDS[:10])[0]
+    np.testing.assert_allclose(row["candidates"], first.candidates)
+    np.testing.assert_allclose(row["score_total"], first.scores["total"])
+
+
+def test_decisions_from_arrays_matches_records():
+    rng = np.random.default_rng(0)
+    b, s, r, n = 2, 4, 2, 3
+    active = np.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool)
+    pos, wp = rng.normal(size=(b, s, 3)), rng.normal(size=(b, s, 3))
+    cand = rng.normal(size=(b, s, r, n, 3))
+    scores = {t: rng.normal(size=(b, s, n)) for t in R.SCORE_TERMS}
+    chosen, tokens = rng.integers(0, n, (b, s)), rng.integers(0, 100, (b, s))
+    table = R.decisions_from_arrays(["a", "b"], active, pos, cand, scores, chosen, wp, tokens)
+    recs = [R.DecisionRecord(["a", "b"][i], j, pos[i, j], cand[i, j], {t: scores[t][i, j] for t in scores},
+                             int(chosen[i, j]), wp[i, j], int(tokens[i, j]))
+            for i in range(b) for j in range(s) if active[i, j]]
+    assert table.to_pylist() == R.decisions_table(recs).to_pylist()
+
+
+def test_readable_mid_run(tmp_path):
+    w = write_run(tmp_path, RECORDS[:20], consolidate_every=0)
+    assert not (tmp_path / "episodes.parquet").exists()
+    eps, dec, metrics = R.read_run(tmp_path)
+    assert eps.num_rows == 20 and metrics is None
+    assert w.done_episode_ids() == {r.episode_id for r in RECORDS[:20]}
+
+
+def test_crash_mid_write_keeps_previous_file(tmp_path, monkeypatch):
+    write_run(tmp_path, RECORDS[:10]).finalize()
+    before = (tmp_path / "episodes.parquet").read_bytes()
+    metrics_before = (tmp_path / "metrics.json").read_text()
+
+    def broken_write(table, where, **kw):
+        with open(where, "wb") as fh:
+            fh.write(b"PAR1 half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(R.pq, "write_table", broken_write)
+    w = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
+    with pytest.raises(OSError, match="disk full"):
+        w.consolidate()
+    monkeypatch.undo()
+    assert (tmp_path / "episodes.parquet").read_bytes() == before
+    assert (tmp_path / "metrics.json").read_text() == metrics_before
+    assert not list(tmp_path.rglob(".*.tmp-*"))
+    assert pq.read_table(tmp_path / "episodes.parquet").num_rows == 10
+
+    def half_json(tmp):
+        tmp.write_text('{"all": {"SR"')
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        R.atomic_write(tmp_path / "metrics.json", half_json)
+    assert (tmp_path / "metrics.json").read_text() == metrics_before
+
+
+def test_resume_skips_finished_and_drops_uncommitted_decisions(tmp_path):
+    w = write_run(tmp_path, RECORDS[:20], consolidate_every=0)  # "killed": never finalized
+    del w
+    # a batch killed between its decisions part and its episodes part
+    orphan = R.decisions_table(decisions_for(RECORDS[20:]))
+    R._write_parquet(tmp_path / "decisions" / "part-00002.parquet", orphan)
+    w = R.RunWriter(tmp_path, {**CONFIG, "notes": "resumed"}, True, bootstrap=200, consolidate_every=0)
+    done = w.done_episode_ids()
+    assert done == {r.episode_id for r in RECORDS[:20]}
+    assert not (tmp_path / "decisions" / "part-00002.parquet").exists()
+    todo = [r for r in RECORDS if r.episode_id not in done]
+    w.append(todo, decisions_for(todo))
+    with pytest.raises(ValueError, match="already written"):
+        w.append(RECORDS[:1])
+    w.finalize()
+    eps, dec, metrics = R.read_run(tmp_path)
+    assert sorted(eps.column("episode_id").to_pylist()) == sorted(r.episode_id for r in RECORDS)
+    assert dec.num_rows == sum(len(r.waypoints) for r in RECORDS)
+    assert metrics["all"]["n"] == len(RECORDS)
+    # resuming a finished run, and a crash after consolidation but before the parts were removed
+    w = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
+    assert w.done_episode_ids() == {r.episode_id for r in RECORDS}
+    R._write_parquet(tmp_path / "episodes" / "part-00009.parquet", R.episodes_table(RECORDS[:5]))
+    assert R.read_run(tmp_path)[0].num_rows == len(RECORDS)
+
+
+def test_resume_with_different_config_is_refused(tmp_path):
+    write_run(tmp_path, RECORDS[:10]).finalize()
+    with pytest.raises(R.ConfigMismatchError, match="par") as err:
+        R.RunWriter(tmp_path, {**CONFIG, "par": 1}, True)
+    assert "ser" not in str(err.value)
+    with pytest.raises(R.ConfigMismatchError, match="weights"):
+        R.RunWriter(tmp_path, {**CONFIG, "weights": [0.5, 0.5, 0.0]}, True)
+    with pytest.raises(R.ConfigMismatchError, match="extra_key"):
+        R.RunWriter(tmp_path, {**CONFIG, "extra_key": 1}, True)
+    with pytest.raises(FileExistsError):
+        R.RunWriter(tmp_path, CONFIG, False)
+    R.RunWriter(tmp_path, {**CONFIG, "weights": (0.5, 0.3, 0.2)}, True)  # tuple == list in JSON
+    fresh = R.RunWriter(tmp_path, CONFIG, False, overwrite=True)
+    assert fresh.done_episode_ids() == set() and not (tmp_path / "episodes.parquet").exists()
+
+
+def test_differences_are_dotted_and_ignore_keys():
+    a = {"scoring": {"w_obs": 0.5, "alpha": 10}, "out_dir": "a", "seed": 0}
+    b = {"scoring": {"w_obs": 0.4, "alpha": 10}, "out_dir": "b", "seed": 0}
+    assert R.config_differences(a, b) == ["scoring.w_obs"]
+    assert R.config_differences(a, b, ignore=("out_dir", "scoring")) == []
+
+
+def test_extra_columns_and_context_manager(tmp_path):
+    with R.RunWriter(tmp_path, CONFIG, False, bootstrap=50, consolidate_every=0) as w:
+        w.append(RECORDS[:3], (), extra={"scene": ["tiny"] * 3})
+    eps, dec, metrics = R.read_run(tmp_path)
+    assert eps.column("scene").to_pylist() == ["tiny"] * 3 and dec.num_rows == 0
+    assert metrics["all"]["n"] == 3
