@@ -47,7 +47,9 @@ def main() -> None:
         manifest["splits"][name] = {"seed": E.SPLITS[name].seed, "seconds": round(dt, 1), **stats(eps)}
         print(name, f"{dt:.1f}s", json.dumps(manifest["splits"][name]), flush=True)
     for name, spec in E.SPLITS.items():
-        if spec.parent is None or (spec.parent not in built and E.split_path(name).exists()):
+        if spec.parent is None:
+            continue
+        if spec.parent not in built and (E.split_path(name).exists() or not E.split_path(spec.parent).exists()):
             continue
         parent = built.get(spec.parent) or E.load_episodes(E.split_path(spec.parent))
         eps = E.generate_split(name, parent=parent)

@@ -7,7 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import objects, scene as sc
+from ttsjax import objects
+from ttsjax import scene as sc
 
 
 def _mujoco_model(geoms: sc.Geoms):
@@ -71,8 +72,11 @@ def test_lookalikes_rules():
             assert name in objects.lookalikes(o)  # symmetric
     # Every type sharing colour or shape is listed (brute force).
     hydrant = objects.CATALOGUE["red_fire_hydrant"]
-    expected = {n for n, t in objects.CATALOGUE.items() if n != hydrant.name
-                and (t.colour == "red" or t.shape == "fire hydrant")}
+    expected = {
+        n
+        for n, t in objects.CATALOGUE.items()
+        if n != hydrant.name and (t.colour == "red" or t.shape == "fire hydrant")
+    }
     assert set(objects.lookalikes("red_fire_hydrant")) == expected
     assert {"red_trash_bin", "red_traffic_cone", "yellow_fire_hydrant"} <= expected
 
@@ -102,7 +106,7 @@ def test_every_object_validates_and_matches_mujoco_extent():
     model, data = _mujoco_model(sc.Geoms.concatenate(parts))
     assert model.ngeom == 1 + sum(n for n, _ in spans)
     start = 1  # geom 0 is the ground plane
-    for name, (n, base) in zip(names, spans):
+    for name, (n, base) in zip(names, spans, strict=True):
         lo, hi = _world_aabb(model, data, range(start, start + n))
         start += n
         t = objects.CATALOGUE[name]

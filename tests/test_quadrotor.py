@@ -5,6 +5,7 @@ All flights share two module-level jitted functions (MJX and rigid, vmapped over
 = 6 s each), so each compiles once per session (and hits the persistent cache after that)."""
 
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +20,7 @@ from ttsjax.quadrotor import (
     QuadParams,
     desired_yaw,
     flight_model,
+    flight_model_xml,
     mix,
     rotor_thrusts,
     uav_actuator_xml,
@@ -80,12 +82,20 @@ def test_flight_model_matches_params():
     assert m.opt.timestep == DT and m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
 
 
+def test_committed_uav_mjcf_is_current():
+    path = Path(__file__).resolve().parents[1] / "scenes" / "uav.xml"
+    assert flight_model_xml(PARAMS) in path.read_text(), "regenerate scenes/uav.xml from flight_model_xml()"
+
+
 def test_uav_body_embeds_in_a_scene():
-    geoms = scene_mod.Geoms(type=np.array([6], np.int32), pos=np.array([[5.0, 0, 5]]), quat=np.array([[1.0, 0, 0, 0]]),
-                            size=np.array([[1.0, 1, 5]]), rgba=np.ones((1, 4)), category=np.zeros(1, np.int32))
+    geoms = scene_mod.Geoms(type=np.array([6], np.int32), pos=np.array([[5.0, 0, 5]]),
+                            quat=np.array([[1.0, 0, 0, 0]]), size=np.array([[1.0, 1, 5]]),
+                            rgba=np.ones((1, 4)),
+                            category=np.zeros(1, np.int32))
     sc = scene_mod.Scene("t", "test", (-10, -10, 10, 10), geoms)
     xml = scene_mod.scene_to_mjcf(sc, uav_xml=uav_body_xml(PARAMS))
-    m = mujoco.MjModel.from_xml_string(xml.replace("</worldbody>", "</worldbody>\n" + uav_actuator_xml(PARAMS)))
+    xml = xml.replace("</worldbody>", "</worldbody>\n" + uav_actuator_xml(PARAMS))
+    m = mujoco.MjModel.from_xml_string(xml)
     assert m.body("uav").id > 0 and m.nu == 4
     assert m.geom("uav_hull").size[0] == pytest.approx(PARAMS.body_radius)
 
@@ -204,7 +214,7 @@ def test_mjx_flight_matches_mujoco_c_closed_loop():
     start = np.asarray(UAVState.hover(START, START_YAW).qpos)
     control = jax.jit(jax.vmap(functools.partial(rotor_thrusts, PARAMS, GAINS)))
     c_pos = np.empty((4, 2 * N_STEPS, 3))
-    for d, q in zip(datas, start):
+    for d, q in zip(datas, start, strict=True):
         d.qpos[:] = q
     for decision, wp in enumerate((WAYPOINT_1, WAYPOINT_2)):
         qpos = np.stack([d.qpos.copy() for d in datas])
@@ -225,7 +235,7 @@ def test_mjx_flight_matches_mujoco_c_closed_loop():
 def test_rigid_engine_matches_mjx_over_whole_flights():
     mjx_r = two_decisions("mjx")
     rig_r = two_decisions("rigid")
-    for a, b in zip(mjx_r, rig_r):
+    for a, b in zip(mjx_r, rig_r, strict=True):
         assert np.abs(a.positions - b.positions).max() < RIGID_VS_MJX_POS_TOL
         assert np.abs(a.qvel - b.qvel).max() < 1e-2
         np.testing.assert_array_equal(a.reached_step, b.reached_step)

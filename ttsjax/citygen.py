@@ -1,9 +1,9 @@
 """Procedural city maps by style, deterministic from a seed.
 
-Every style lays a street grid over a square map centred on the origin: a border street runs round the edge and
-interior streets split the map into blocks. Streets are kept clear except for street lights and parked vehicles
-at the kerbs, so a flyer at 5-30 m altitude can reach most points along them. Blocks are filled per style.
-Geom counts stay at roughly 300-1500 per map because depth casting and collision cost scale with them.
+Every style lays a street grid over a square map centred on the origin: a border street runs round the edge
+and interior streets split the map into blocks. Streets are kept clear except for street lights and parked
+vehicles at the kerbs, so a flyer at 5-30 m altitude can reach most points along them. Blocks are filled per
+style. Geom counts stay at roughly 300-1500 per map because depth casting and collision cost scale with them.
 
 Styles (see docs/formats.md, "How each style is built"):
   downtown   dense blocks of towers, 20-100 m, a few plazas           (seen)
@@ -27,8 +27,14 @@ UNSEEN_STYLES = ("harbour", "old_town")
 STYLES = SEEN_STYLES + UNSEEN_STYLES
 
 # Default map side (metres) and the geom categories each style promises (tests check them).
-STYLE_SIZE = {"downtown": 480.0, "suburb": 440.0, "industrial": 540.0, "park": 420.0, "harbour": 520.0,
-              "old_town": 400.0}
+STYLE_SIZE = {
+    "downtown": 480.0,
+    "suburb": 440.0,
+    "industrial": 540.0,
+    "park": 420.0,
+    "harbour": 520.0,
+    "old_town": 400.0,
+}
 STYLE_CATEGORIES = {
     "downtown": ("building", "tree", "pole", "furniture", "vehicle"),
     "suburb": ("building", "tree", "pole", "vehicle"),
@@ -38,10 +44,28 @@ STYLE_CATEGORIES = {
     "old_town": ("building", "tree", "pole", "furniture", "misc"),
 }
 
-_FACADES = np.array([(0.62, 0.6, 0.57), (0.72, 0.68, 0.6), (0.55, 0.57, 0.6), (0.45, 0.47, 0.52),
-                     (0.66, 0.52, 0.42), (0.58, 0.42, 0.34), (0.8, 0.77, 0.7), (0.5, 0.52, 0.5)])
-_VEHICLE_PAINT = np.array([(0.2, 0.3, 0.6), (0.35, 0.35, 0.38), (0.75, 0.75, 0.75), (0.15, 0.15, 0.15),
-                           (0.45, 0.15, 0.15), (0.25, 0.4, 0.3)])
+_FACADES = np.array(
+    [
+        (0.62, 0.6, 0.57),
+        (0.72, 0.68, 0.6),
+        (0.55, 0.57, 0.6),
+        (0.45, 0.47, 0.52),
+        (0.66, 0.52, 0.42),
+        (0.58, 0.42, 0.34),
+        (0.8, 0.77, 0.7),
+        (0.5, 0.52, 0.5),
+    ]
+)
+_VEHICLE_PAINT = np.array(
+    [
+        (0.2, 0.3, 0.6),
+        (0.35, 0.35, 0.38),
+        (0.75, 0.75, 0.75),
+        (0.15, 0.15, 0.15),
+        (0.45, 0.15, 0.15),
+        (0.25, 0.4, 0.3),
+    ]
+)
 
 
 class _Builder:
@@ -53,8 +77,16 @@ class _Builder:
 
     def add(self, kind, pos, size, category, rgba=None, yaw=0.0):
         rgba = tuple(rgba) + (1.0,) * (4 - len(rgba)) if rgba is not None else sc.CATEGORY_RGBA[category]
-        self.rows.append((sc.GEOM_TYPES[kind], tuple(pos), tuple(size) + (0.0,) * (3 - len(size)),
-                          tuple(sc.yaw_quat(yaw)), rgba, sc.CATEGORIES.index(category)))
+        self.rows.append(
+            (
+                sc.GEOM_TYPES[kind],
+                tuple(pos),
+                tuple(size) + (0.0,) * (3 - len(size)),
+                tuple(sc.yaw_quat(yaw)),
+                rgba,
+                sc.CATEGORIES.index(category),
+            )
+        )
 
     def box(self, x, y, hx, hy, hz, category="building", rgba=None, yaw=0.0, z0=0.0):
         self.add("box", (x, y, z0 + hz), (hx, hy, hz), category, rgba, yaw)
@@ -104,12 +136,20 @@ class _Builder:
     def geoms(self) -> sc.Geoms:
         if not self.rows:
             return sc.Geoms.empty()
-        t, p, s, q, c, k = zip(*self.rows)
-        return sc.Geoms(type=np.asarray(t, np.int32), pos=np.asarray(p, float), quat=np.asarray(q, float),
-                        size=np.asarray(s, float), rgba=np.asarray(c, float), category=np.asarray(k, np.int32))
+        t, p, s, q, c, k = zip(*self.rows, strict=True)
+        return sc.Geoms(
+            type=np.asarray(t, np.int32),
+            pos=np.asarray(p, float),
+            quat=np.asarray(q, float),
+            size=np.asarray(s, float),
+            rgba=np.asarray(c, float),
+            category=np.asarray(k, np.int32),
+        )
 
 
-def street_lines(size: float, block: float, width: float, jitter: float, rng: np.random.Generator) -> np.ndarray:
+def street_lines(
+    size: float, block: float, width: float, jitter: float, rng: np.random.Generator
+) -> np.ndarray:
     """Street centre coordinates along one axis: the two border streets and jittered interior ones."""
     lo, hi = -size / 2 + width / 2, size / 2 - width / 2
     n = max(1, int(round((hi - lo) / (block + width))))
@@ -121,21 +161,25 @@ def street_lines(size: float, block: float, width: float, jitter: float, rng: np
 
 def _blocks(xs, ys, width):
     """(x0, y0, x1, y1) of each block between the streets."""
-    return [(xs[i] + width / 2, ys[j] + width / 2, xs[i + 1] - width / 2, ys[j + 1] - width / 2)
-            for i in range(len(xs) - 1) for j in range(len(ys) - 1)]
+    return [
+        (xs[i] + width / 2, ys[j] + width / 2, xs[i + 1] - width / 2, ys[j + 1] - width / 2)
+        for i in range(len(xs) - 1)
+        for j in range(len(ys) - 1)
+    ]
 
 
 def _street_furniture(b: _Builder, xs, ys, width, size, light_every, car_prob, furniture_prob):
     """Lights along both kerbs of every street, parked cars at the kerbs, benches and bins by the kerb."""
     rng = b.rng
     for axis, lines in ((0, xs), (1, ys)):
+        cross = ys if axis == 0 else xs  # a street runs between the first and last crossing street
         for c in lines:
             for side in (-1, 1):
                 kerb = c + side * (width / 2 - 0.8)
                 park = c + side * (width / 2 - 2.2)
-                for t in np.arange(-size / 2 + light_every / 2, size / 2, light_every):
+                for t in np.arange(cross[0] + light_every / 2, cross[-1], light_every):
                     # Skip crossings so intersections stay open.
-                    if np.min(np.abs((ys if axis == 0 else xs) - t)) < width:
+                    if np.min(np.abs(cross - t)) < width:
                         continue
                     x, y = (kerb, t) if axis == 0 else (t, kerb)
                     b.light(x, y)
@@ -144,7 +188,7 @@ def _street_furniture(b: _Builder, xs, ys, width, size, light_every, car_prob, f
                     off = light_every / 2
                     if u < car_prob:
                         px, py = (park, t + off) if axis == 0 else (t + off, park)
-                        if np.min(np.abs((ys if axis == 0 else xs) - (t + off))) > width:
+                        if np.min(np.abs(cross - (t + off))) > width and t + off < cross[-1]:
                             b.vehicle(px, py, yaw)
                     elif u < car_prob + furniture_prob:
                         px, py = (kerb, t + 3.0) if axis == 0 else (t + 3.0, kerb)
@@ -228,12 +272,25 @@ def _industrial(b: _Builder, size):
                 h = float(rng.uniform(8, 18))
                 b.box(cx, cy, lx - 4, ly - 6, h / 2, "building", b.facade())
                 if rng.uniform() < 0.4:
-                    b.cylinder(cx + lx - 8, cy + ly - 10, 1.5, float(rng.uniform(20, 30)), "building",
-                               (0.45, 0.4, 0.38))  # chimney, 40-60 m
+                    b.cylinder(
+                        cx + lx - 8,
+                        cy + ly - 10,
+                        1.5,
+                        float(rng.uniform(20, 30)),
+                        "building",
+                        (0.45, 0.4, 0.38),
+                    )  # chimney, 40-60 m
         elif kind == "tanks":
             r = float(rng.uniform(6, 10))
-            for cx, cy, lx, ly in _lots(x0, y0, x1, y1, max(1, int((x1 - x0) // (2 * r + 8))),
-                                         max(1, int((y1 - y0) // (2 * r + 8))), 8.0):
+            for cx, cy, lx, ly in _lots(
+                x0,
+                y0,
+                x1,
+                y1,
+                max(1, int((x1 - x0) // (2 * r + 8))),
+                max(1, int((y1 - y0) // (2 * r + 8))),
+                8.0,
+            ):
                 rr = min(r, lx - 1, ly - 1)
                 b.cylinder(cx, cy, rr, float(rng.uniform(6, 14)), "misc", (0.78, 0.78, 0.76))
         else:
@@ -262,8 +319,14 @@ def _park(b: _Builder, size):
             b.building(cx, cy, lx, ly, float(rng.uniform(12, 40)), max_yaw=0.2)
     # A low hedge round the park with four gates.
     e = inner + 1.0
-    for k, (x, y, hx, hy) in enumerate(((0, e, inner / 2 - 6, 0.5), (0, -e, inner / 2 - 6, 0.5),
-                                        (e, 0, 0.5, inner / 2 - 6), (-e, 0, 0.5, inner / 2 - 6))):
+    for k, (x, y, hx, hy) in enumerate(
+        (
+            (0, e, inner / 2 - 6, 0.5),
+            (0, -e, inner / 2 - 6, 0.5),
+            (e, 0, 0.5, inner / 2 - 6),
+            (-e, 0, 0.5, inner / 2 - 6),
+        )
+    ):
         for sgn in (-1, 1):
             ox, oy = (sgn * (inner / 2 + 6), 0) if k < 2 else (0, sgn * (inner / 2 + 6))
             b.box(x + ox, y + oy, hx, hy, 0.6, "wall", (0.15, 0.35, 0.12))
@@ -315,8 +378,8 @@ def _harbour(b: _Builder, size):
             b.box(qx + 10, y + dy, 1.0, 1.0, 20.0, "misc", (0.85, 0.45, 0.1))
         b.box(qx + 15, y, 35.0, 9.0, 1.5, "misc", (0.85, 0.45, 0.1), z0=40.0)
     # Moored ships: a hull and a superstructure at the stern.
-    for y in np.arange(-size / 2 + 70, size / 2 - 60, 110.0):
-        hl, hw = float(rng.uniform(40, 70)), float(rng.uniform(8, 12))
+    for y in np.linspace(-size / 2 + 70, size / 2 - 70, 4):
+        hl, hw = float(rng.uniform(35, 55)), float(rng.uniform(8, 12))
         sx = quay + 40 + hw
         hull = np.clip(_VEHICLE_PAINT[rng.integers(len(_VEHICLE_PAINT))], 0, 1)
         b.box(sx, y, hw, hl, 5.0, "misc", hull)
@@ -332,10 +395,15 @@ def _old_town(b: _Builder, size):
     # Irregular streets: every band between two east-west streets has its own staggered north-south streets,
     # giving T-junctions and offset blocks instead of a grid.
     ys = street_lines(size, 55, w, 0.3, rng)
-    bands = [(ys[j], ys[j + 1], street_lines(size, float(rng.uniform(45, 75)), w, 0.35, rng))
-             for j in range(len(ys) - 1)]
-    blocks = [(xs[i] + w / 2, ya + w / 2, xs[i + 1] - w / 2, yb - w / 2)
-              for ya, yb, xs in bands for i in range(len(xs) - 1)]
+    bands = [
+        (ys[j], ys[j + 1], street_lines(size, float(rng.uniform(45, 75)), w, 0.35, rng))
+        for j in range(len(ys) - 1)
+    ]
+    blocks = [
+        (xs[i] + w / 2, ya + w / 2, xs[i + 1] - w / 2, yb - w / 2)
+        for ya, yb, xs in bands
+        for i in range(len(xs) - 1)
+    ]
     square = int(np.argmin([math.hypot((x0 + x1) / 2, (y0 + y1) / 2) for x0, y0, x1, y1 in blocks]))
     for k, (x0, y0, x1, y1) in enumerate(blocks):
         if k == square:
@@ -347,12 +415,19 @@ def _old_town(b: _Builder, size):
             continue
         # A perimeter block: row houses along each side round a courtyard, each slightly turned.
         depth = min(float(rng.uniform(8, 12)), (y1 - y0) / 3, (x1 - x0) / 3)
-        gate_side, gate = int(rng.integers(4)), float(rng.uniform())  # one gap opens the courtyard to a street
+        gate_side, gate = (
+            int(rng.integers(4)),
+            float(rng.uniform()),
+        )  # one gap opens the courtyard to a street
         for side in range(4):
             horiz = side < 2
             a0, a1 = (x0, x1) if horiz else (y0 + depth, y1 - depth)
             n = max(1, int((a1 - a0) // float(rng.uniform(8, 14))))
-            edge = (y0 + depth / 2, y1 - depth / 2)[side % 2] if horiz else (x0 + depth / 2, x1 - depth / 2)[side % 2]
+            edge = (
+                (y0 + depth / 2, y1 - depth / 2)[side % 2]
+                if horiz
+                else (x0 + depth / 2, x1 - depth / 2)[side % 2]
+            )
             seg = (a1 - a0) / n
             for i in range(n):
                 if side == gate_side and i == int(gate * n):
@@ -380,8 +455,14 @@ def _old_town(b: _Builder, size):
                 b.bench(x, y, math.pi / 2 if axis == 0 else 0.0) if rng.uniform() < 0.5 else b.bin(x, y)
 
 
-_STYLE_FN = {"downtown": _downtown, "suburb": _suburb, "industrial": _industrial, "park": _park,
-             "harbour": _harbour, "old_town": _old_town}
+_STYLE_FN = {
+    "downtown": _downtown,
+    "suburb": _suburb,
+    "industrial": _industrial,
+    "park": _park,
+    "harbour": _harbour,
+    "old_town": _old_town,
+}
 
 
 def generate_city(style: str, seed: int, size: float | None = None, name: str | None = None) -> sc.Scene:
@@ -391,15 +472,20 @@ def generate_city(style: str, seed: int, size: float | None = None, name: str | 
     size = float(size or STYLE_SIZE[style])
     b = _Builder(np.random.default_rng([seed, STYLES.index(style)]))
     _STYLE_FN[style](b, size)
-    scene = sc.Scene(name=name or f"{style}_{seed}", style=style, extent=(-size / 2, -size / 2, size / 2, size / 2),
-                     geoms=b.geoms(), source=f"procedural (ttsjax.citygen, style={style}, seed={seed})")
+    scene = sc.Scene(
+        name=name or f"{style}_{seed}",
+        style=style,
+        extent=(-size / 2, -size / 2, size / 2, size / 2),
+        geoms=b.geoms(),
+        source=f"procedural (ttsjax.citygen, style={style}, seed={seed})",
+    )
     scene.validate()
     return scene
 
 
 def occupancy_slice(scene: sc.Scene, z: float, resolution: float = 2.0, clearance: float = 0.0) -> np.ndarray:
-    """(nx, ny) bool: cells of the horizontal slice at altitude `z` whose centre lies within `clearance` metres
-    of a geom. Cell (i, j) has centre (xmin + (i + 0.5) * resolution, ymin + (j + 0.5) * resolution).
+    """(nx, ny) bool: cells of the horizontal slice at altitude `z` whose centre lies within `clearance`
+    metres of a geom. Cell (i, j) has centre (xmin + (i + 0.5) * resolution, ymin + (j + 0.5) * resolution).
 
     Assumes upright geoms (yaw-only rotation), as every map here has. A quick free-space summary for checking
     street corridors; the planner keeps its own 3-D occupancy grid."""

@@ -24,6 +24,7 @@ import numpy as np
 from flax import struct
 
 from ttsjax.quadrotor import (
+    DEFAULT_PARAMS,
     GRAVITY,
     ControllerGains,
     QuadParams,
@@ -68,8 +69,9 @@ class UAVState:
         return jnp.vectorize(quat_yaw, signature="(4)->()")(self.qpos[..., 3:7])
 
     def validate(self) -> None:
-        if self.qpos.shape[-1] != 7 or self.qvel.shape[-1] != 6 or self.qpos.shape[:-1] != self.qvel.shape[:-1]:
-            raise ValueError(f"UAVState: qpos {self.qpos.shape} / qvel {self.qvel.shape}, expected (..., 7) / (..., 6)")
+        qs, vs = self.qpos.shape, self.qvel.shape
+        if qs[-1:] != (7,) or vs[-1:] != (6,) or qs[:-1] != vs[:-1]:
+            raise ValueError(f"UAVState: qpos {qs} / qvel {vs}, expected (..., 7) / (..., 6)")
         norm = np.linalg.norm(np.asarray(self.qpos[..., 3:7]), axis=-1)
         if not np.all(np.abs(norm - 1) < 1e-3):
             raise ValueError("UAVState: qpos[..., 3:7] is not a unit quaternion")
@@ -161,7 +163,7 @@ def make_step(params: QuadParams, engine: str) -> StepFn:
     return _STEP_BUILDERS[engine](params)
 
 
-def make_flight(params: QuadParams = QuadParams(), engine: str = "mjx", n_steps: int = 500,
+def make_flight(params: QuadParams = DEFAULT_PARAMS, engine: str = "mjx", n_steps: int = 500,
                 reach_tolerance: float = 0.3) -> Callable[..., FlightResult]:
     """Build the pure single-episode flight of one decision.
 

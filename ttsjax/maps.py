@@ -35,8 +35,9 @@ def _index(maps_dir: Path = MAPS_DIR) -> dict:
             if key not in info:
                 raise sc.SceneFormatError(f"{path}: maps['{name}']: missing field '{key}'")
         if info["role"] not in ROLES:
-            raise sc.SceneFormatError(f"{path}: maps['{name}']: field 'role' = {info['role']!r} "
-                                      f"is not one of {list(ROLES)}")
+            raise sc.SceneFormatError(
+                f"{path}: maps['{name}']: field 'role' = {info['role']!r} is not one of {list(ROLES)}"
+            )
     return d["maps"]
 
 

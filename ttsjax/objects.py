@@ -46,11 +46,18 @@ COLOURS = {
     "grey": (0.55, 0.55, 0.57, 1.0),
 }
 # Secondary part colours (wheels, posts, legs, pedestals); "main" means the type's own colour.
-_PART_RGBA = {"dark": (0.12, 0.12, 0.12, 1.0), "stone": (0.6, 0.6, 0.6, 1.0), "light": (0.92, 0.92, 0.92, 1.0)}
+_PART_RGBA = {
+    "dark": (0.12, 0.12, 0.12, 1.0),
+    "stone": (0.6, 0.6, 0.6, 1.0),
+    "light": (0.92, 0.92, 0.92, 1.0),
+}
 
 # Axis quaternions (w, x, y, z) that turn a capsule/cylinder's local z onto the object's x or y axis.
-_AXIS_QUAT = {"z": (1.0, 0.0, 0.0, 0.0), "x": (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0),
-              "y": (math.sqrt(0.5), -math.sqrt(0.5), 0.0, 0.0)}
+_AXIS_QUAT = {
+    "z": (1.0, 0.0, 0.0, 0.0),
+    "x": (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0),
+    "y": (math.sqrt(0.5), -math.sqrt(0.5), 0.0, 0.0),
+}
 
 # A part: (geom type, local centre (x, y, z above base), size, axis, colour key).
 _Part = tuple
@@ -59,15 +66,22 @@ _Part = tuple
 def _cone() -> list[_Part]:
     parts = [("box", (0, 0, 0.025), (0.36, 0.36, 0.025), "z", "main")]
     for k, r in enumerate((0.3, 0.24, 0.18, 0.12, 0.07)):
-        parts.append(("cylinder", (0, 0, 0.05 + 0.1 + 0.2 * k), (r, 0.1, 0), "z", "light" if k == 2 else "main"))
+        parts.append(
+            ("cylinder", (0, 0, 0.05 + 0.1 + 0.2 * k), (r, 0.1, 0), "z", "light" if k == 2 else "main")
+        )
     return parts
 
 
 def _car(taxi: bool = False) -> list[_Part]:
-    parts = [("box", (0, 0, 0.65), (2.1, 0.9, 0.35), "z", "main"),
-             ("box", (-0.2, 0, 1.25), (1.1, 0.8, 0.25), "z", "main")]
-    parts += [("cylinder", (sx * 1.35, sy * 0.85, 0.33), (0.33, 0.12, 0), "y", "dark")
-              for sx in (-1, 1) for sy in (-1, 1)]
+    parts = [
+        ("box", (0, 0, 0.65), (2.1, 0.9, 0.35), "z", "main"),
+        ("box", (-0.2, 0, 1.25), (1.1, 0.8, 0.25), "z", "main"),
+    ]
+    parts += [
+        ("cylinder", (sx * 1.35, sy * 0.85, 0.33), (0.33, 0.12, 0), "y", "dark")
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     if taxi:
         parts.append(("box", (-0.2, 0, 1.58), (0.25, 0.4, 0.08), "z", "light"))
     return parts
@@ -75,56 +89,85 @@ def _car(taxi: bool = False) -> list[_Part]:
 
 def _quadruped(body_half, body_z, head_r_or_half, head_x, head_z, leg_r, leg_half, leg_dx, leg_dy, capsule):
     if capsule:  # sheep: woolly rounded body and head
-        parts = [("capsule", (0, 0, body_z), (body_half[2], body_half[0] - body_half[2], 0), "x", "main"),
-                 ("sphere", (head_x, 0, head_z), (head_r_or_half, 0, 0), "z", "main")]
+        parts = [
+            ("capsule", (0, 0, body_z), (body_half[2], body_half[0] - body_half[2], 0), "x", "main"),
+            ("sphere", (head_x, 0, head_z), (head_r_or_half, 0, 0), "z", "main"),
+        ]
     else:  # cow: boxy body and head
-        parts = [("box", (0, 0, body_z), body_half, "z", "main"),
-                 ("box", (head_x, 0, head_z), head_r_or_half, "z", "main")]
-    parts += [("cylinder", (sx * leg_dx, sy * leg_dy, leg_half), (leg_r, leg_half, 0), "z", "dark")
-              for sx in (-1, 1) for sy in (-1, 1)]
+        parts = [
+            ("box", (0, 0, body_z), body_half, "z", "main"),
+            ("box", (head_x, 0, head_z), head_r_or_half, "z", "main"),
+        ]
+    parts += [
+        ("cylinder", (sx * leg_dx, sy * leg_dy, leg_half), (leg_r, leg_half, 0), "z", "dark")
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     return parts
 
 
 SHAPES: dict[str, list[_Part]] = {
-    "fire hydrant": [("cylinder", (0, 0, 0.05), (0.24, 0.05, 0), "z", "main"),
-                     ("cylinder", (0, 0, 0.45), (0.18, 0.35, 0), "z", "main"),
-                     ("sphere", (0, 0, 0.8), (0.2, 0, 0), "z", "main"),
-                     ("capsule", (0, 0, 0.55), (0.08, 0.2, 0), "y", "main"),
-                     ("cylinder", (0.22, 0, 0.55), (0.1, 0.06, 0), "x", "main")],
-    "trash bin": [("cylinder", (0, 0, 0.5), (0.35, 0.5, 0), "z", "main"),
-                  ("cylinder", (0, 0, 1.04), (0.39, 0.04, 0), "z", "main"),
-                  ("box", (0, 0, 1.12), (0.15, 0.03, 0.04), "z", "dark")],
+    "fire hydrant": [
+        ("cylinder", (0, 0, 0.05), (0.24, 0.05, 0), "z", "main"),
+        ("cylinder", (0, 0, 0.45), (0.18, 0.35, 0), "z", "main"),
+        ("sphere", (0, 0, 0.8), (0.2, 0, 0), "z", "main"),
+        ("capsule", (0, 0, 0.55), (0.08, 0.2, 0), "y", "main"),
+        ("cylinder", (0.22, 0, 0.55), (0.1, 0.06, 0), "x", "main"),
+    ],
+    "trash bin": [
+        ("cylinder", (0, 0, 0.5), (0.35, 0.5, 0), "z", "main"),
+        ("cylinder", (0, 0, 1.04), (0.39, 0.04, 0), "z", "main"),
+        ("box", (0, 0, 1.12), (0.15, 0.03, 0.04), "z", "dark"),
+    ],
     "traffic cone": _cone(),
-    "mailbox": [("box", (0, 0, 0.45), (0.07, 0.07, 0.45), "z", "dark"),
-                ("box", (0, 0, 1.1), (0.32, 0.24, 0.2), "z", "main"),
-                ("cylinder", (0, 0, 1.3), (0.24, 0.32, 0), "x", "main")],
+    "mailbox": [
+        ("box", (0, 0, 0.45), (0.07, 0.07, 0.45), "z", "dark"),
+        ("box", (0, 0, 1.1), (0.32, 0.24, 0.2), "z", "main"),
+        ("cylinder", (0, 0, 1.3), (0.24, 0.32, 0), "x", "main"),
+    ],
     "sheep": _quadruped((0.72, 0.36, 0.36), 0.8, 0.22, 0.82, 1.0, 0.06, 0.25, 0.35, 0.18, capsule=True),
     "car": _car(),
     "taxi": _car(taxi=True),
-    "bench": [("box", (0, 0, 0.46), (0.95, 0.26, 0.04), "z", "main"),
-              ("box", (0, -0.24, 0.82), (0.95, 0.04, 0.2), "z", "main"),
-              ("box", (-0.85, 0, 0.21), (0.05, 0.26, 0.21), "z", "dark"),
-              ("box", (0.85, 0, 0.21), (0.05, 0.26, 0.21), "z", "dark")],
-    "statue": [("box", (0, 0, 0.5), (0.6, 0.6, 0.5), "z", "stone"),
-               ("capsule", (0, 0, 1.75), (0.32, 0.43, 0), "z", "main"),
-               ("sphere", (0, 0, 2.75), (0.27, 0, 0), "z", "main"),
-               ("capsule", (0, 0, 2.0), (0.1, 0.55, 0), "y", "main")],
-    "barrel": [("cylinder", (0, 0, 0.5), (0.34, 0.5, 0), "z", "main"),
-               ("cylinder", (0, 0, 0.22), (0.36, 0.03, 0), "z", "dark"),
-               ("cylinder", (0, 0, 0.78), (0.36, 0.03, 0), "z", "dark")],
-    "crate": [("box", (0, 0, 0.6), (0.6, 0.6, 0.6), "z", "main"),
-              ("box", (0, 0, 0.6), (0.62, 0.62, 0.06), "z", "dark")],
-    "cow": _quadruped((0.9, 0.4, 0.38), 1.12, (0.28, 0.2, 0.2), 1.12, 1.4, 0.09, 0.37, 0.68, 0.26, capsule=False),
-    "telephone booth": [("box", (0, 0, 1.15), (0.55, 0.55, 1.15), "z", "main"),
-                        ("box", (0, 0, 2.38), (0.6, 0.6, 0.08), "z", "main"),
-                        ("box", (0.56, 0, 1.3), (0.02, 0.4, 0.7), "z", "light")],
+    "bench": [
+        ("box", (0, 0, 0.46), (0.95, 0.26, 0.04), "z", "main"),
+        ("box", (0, -0.24, 0.82), (0.95, 0.04, 0.2), "z", "main"),
+        ("box", (-0.85, 0, 0.21), (0.05, 0.26, 0.21), "z", "dark"),
+        ("box", (0.85, 0, 0.21), (0.05, 0.26, 0.21), "z", "dark"),
+    ],
+    "statue": [
+        ("box", (0, 0, 0.5), (0.6, 0.6, 0.5), "z", "stone"),
+        ("capsule", (0, 0, 1.75), (0.32, 0.43, 0), "z", "main"),
+        ("sphere", (0, 0, 2.75), (0.27, 0, 0), "z", "main"),
+        ("capsule", (0, 0, 2.0), (0.1, 0.55, 0), "y", "main"),
+    ],
+    "barrel": [
+        ("cylinder", (0, 0, 0.5), (0.34, 0.5, 0), "z", "main"),
+        ("cylinder", (0, 0, 0.22), (0.36, 0.03, 0), "z", "dark"),
+        ("cylinder", (0, 0, 0.78), (0.36, 0.03, 0), "z", "dark"),
+    ],
+    "crate": [
+        ("box", (0, 0, 0.6), (0.6, 0.6, 0.6), "z", "main"),
+        ("box", (0, 0, 0.6), (0.62, 0.62, 0.06), "z", "dark"),
+    ],
+    "cow": _quadruped(
+        (0.9, 0.4, 0.38), 1.12, (0.28, 0.2, 0.2), 1.12, 1.4, 0.09, 0.37, 0.68, 0.26, capsule=False
+    ),
+    "telephone booth": [
+        ("box", (0, 0, 1.15), (0.55, 0.55, 1.15), "z", "main"),
+        ("box", (0, 0, 2.38), (0.6, 0.6, 0.08), "z", "main"),
+        ("box", (0.56, 0, 1.3), (0.02, 0.4, 0.7), "z", "light"),
+    ],
     "ball": [("sphere", (0, 0, 0.75), (0.75, 0, 0), "z", "main")],
-    "parasol": [("cylinder", (0, 0, 0.05), (0.35, 0.05, 0), "z", "dark"),
-                ("cylinder", (0, 0, 1.15), (0.04, 1.1, 0), "z", "stone"),
-                ("cylinder", (0, 0, 2.2), (1.3, 0.07, 0), "z", "main"),
-                ("sphere", (0, 0, 2.3), (0.12, 0, 0), "z", "main")],
-    "vending machine": [("box", (0, 0, 0.95), (0.45, 0.5, 0.95), "z", "main"),
-                        ("box", (0.46, 0, 1.2), (0.02, 0.35, 0.5), "z", "light")],
+    "parasol": [
+        ("cylinder", (0, 0, 0.05), (0.35, 0.05, 0), "z", "dark"),
+        ("cylinder", (0, 0, 1.15), (0.04, 1.1, 0), "z", "stone"),
+        ("cylinder", (0, 0, 2.2), (1.3, 0.07, 0), "z", "main"),
+        ("sphere", (0, 0, 2.3), (0.12, 0, 0), "z", "main"),
+    ],
+    "vending machine": [
+        ("box", (0, 0, 0.95), (0.45, 0.5, 0.95), "z", "main"),
+        ("box", (0.46, 0, 1.2), (0.02, 0.35, 0.5), "z", "light"),
+    ],
 }
 
 # (name, colour, shape-builder key, noun, split); description is "<colour> <noun>".
@@ -182,8 +225,15 @@ def _parts_top(parts: list[_Part]) -> float:
 
 
 CATALOGUE: dict[str, ObjectType] = {
-    name: ObjectType(name=name, description=f"{colour} {_DESCRIPTION_NOUN.get(name, noun)}", colour=colour,
-                     shape=noun, rgba=COLOURS[colour], split=split, height=_parts_top(SHAPES[key]))
+    name: ObjectType(
+        name=name,
+        description=f"{colour} {_DESCRIPTION_NOUN.get(name, noun)}",
+        colour=colour,
+        shape=noun,
+        rgba=COLOURS[colour],
+        split=split,
+        height=_parts_top(SHAPES[key]),
+    )
     for name, colour, key, noun, split in _TYPES
 }
 SEEN_TYPES: tuple[str, ...] = tuple(n for n, t in CATALOGUE.items() if t.split == "seen")
@@ -201,8 +251,14 @@ def get_type(type_name: str) -> ObjectType:
 def _quat_mul(a, b) -> np.ndarray:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
-    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
 
 
 def object_geoms(type_name: str, pos, yaw: float, role: str = "target") -> sc.Geoms:
@@ -224,9 +280,14 @@ def object_geoms(type_name: str, pos, yaw: float, role: str = "target") -> sc.Ge
         sizes.append(size)
         rgbas.append(obj.rgba if colour == "main" else _PART_RGBA[colour])
     n = len(parts)
-    return sc.Geoms(type=np.asarray(types, np.int32), pos=np.asarray(centres, float),
-                    quat=np.asarray(quats, float), size=np.asarray(sizes, float),
-                    rgba=np.asarray(rgbas, float), category=np.full((n,), sc.CATEGORIES.index(role), np.int32))
+    return sc.Geoms(
+        type=np.asarray(types, np.int32),
+        pos=np.asarray(centres, float),
+        quat=np.asarray(quats, float),
+        size=np.asarray(sizes, float),
+        rgba=np.asarray(rgbas, float),
+        category=np.full((n,), sc.CATEGORIES.index(role), np.int32),
+    )
 
 
 def object_centre(type_name: str, pos) -> np.ndarray:
@@ -240,7 +301,8 @@ def lookalikes(type_name: str, same_split: bool = False) -> tuple[str, ...]:
 
     Types of the same split come first; with `same_split=True` only those are returned."""
     obj = get_type(type_name)
-    similar = [n for n, t in CATALOGUE.items()
-               if n != type_name and (t.colour == obj.colour or t.shape == obj.shape)]
+    similar = [
+        n for n, t in CATALOGUE.items() if n != type_name and (t.colour == obj.colour or t.shape == obj.shape)
+    ]
     own = [n for n in similar if CATALOGUE[n].split == obj.split]
     return tuple(own) if same_split else tuple(own + [n for n in similar if n not in own])

@@ -76,7 +76,10 @@ class QuadParams:
         return np.stack([np.ones(4), p[:, 1], -p[:, 0], self.torque_constant * self.rotor_yaw_sign])
 
 
-def uav_body_xml(params: QuadParams = QuadParams(), pos=(0.0, 0.0, 1.0)) -> str:
+DEFAULT_PARAMS = QuadParams()
+
+
+def uav_body_xml(params: QuadParams = DEFAULT_PARAMS, pos=(0.0, 0.0, 1.0)) -> str:
     """The `<body name="uav">` element: a free joint, explicit inertia, the collision sphere
     (`params.body_radius`, contype/conaffinity 1) and one site per rotor. Embed it in a scene with
     `scene.scene_to_mjcf(scene, uav_xml=uav_body_xml(p))`; the rotors need `uav_actuator_xml(p)` too."""
@@ -85,9 +88,10 @@ def uav_body_xml(params: QuadParams = QuadParams(), pos=(0.0, 0.0, 1.0)) -> str:
         f'      <site name="rotor{i}" pos="{x:.6g} {y:.6g} {z:.6g}" size="0.12 0.005" type="cylinder" '
         f'rgba="0.2 0.2 0.2 0.6" group="3"/>'
         for i, (x, y, z) in enumerate(params.rotor_positions))
-    return f"""    <!-- quadrotor: mass {params.mass} kg, inertia {ixx} {iyy} {izz} kg m^2, arm {params.arm_length} m,
-         k_f {params.thrust_constant} N/(rad/s)^2, max {params.max_thrust:.3f} N per rotor,
-         k_m {params.torque_constant} m (yaw torque per N of thrust), collision sphere r = {params.body_radius} m -->
+    return f"""    <!-- quadrotor: mass {params.mass} kg, inertia {ixx} {iyy} {izz} kg m^2,
+         arm {params.arm_length} m, k_f {params.thrust_constant} N/(rad/s)^2,
+         max {params.max_thrust:.3f} N per rotor, k_m {params.torque_constant} m (yaw torque per N of thrust),
+         collision sphere r = {params.body_radius} m -->
     <body name="uav" pos="{pos[0]:.6g} {pos[1]:.6g} {pos[2]:.6g}">
       <freejoint name="uav"/>
       <inertial pos="0 0 0" mass="{params.mass}" diaginertia="{ixx} {iyy} {izz}"/>
@@ -96,16 +100,20 @@ def uav_body_xml(params: QuadParams = QuadParams(), pos=(0.0, 0.0, 1.0)) -> str:
     </body>"""
 
 
-def uav_actuator_xml(params: QuadParams = QuadParams()) -> str:
+def uav_actuator_xml(params: QuadParams = DEFAULT_PARAMS) -> str:
     """The `<actuator>` element: one thrust actuator per rotor site, force along body z, yaw torque
     `sign * k_m` per newton (gear "0 0 1 0 0 +-k_m"), ctrl = thrust in N clamped to [0, max_thrust]."""
-    lines = [f'    <general name="thrust{i}" site="rotor{i}" gear="0 0 1 0 0 {s * params.torque_constant:.6g}" '
+    lines = [f'    <general name="thrust{i}" site="rotor{i}" '
+             f'gear="0 0 1 0 0 {s * params.torque_constant:.6g}" '
              f'ctrllimited="true" ctrlrange="0 {params.max_thrust:.6g}"/>'
              for i, s in enumerate(params.rotor_yaw_sign)]
-    return "  <actuator>\n" + "\n".join(lines) + "\n  </actuator>"
+    note = ("    <!-- rotors: 0 front-left CCW, 1 rear-left CW, 2 rear-right CCW, 3 front-right CW;\n"
+            "         a CCW rotor's reaction torque on the body is -z, hence gear yaw -k_m;"
+            " ctrl = thrust in N -->")
+    return "  <actuator>\n" + note + "\n" + "\n".join(lines) + "\n  </actuator>"
 
 
-def flight_model_xml(params: QuadParams = QuadParams()) -> str:
+def flight_model_xml(params: QuadParams = DEFAULT_PARAMS) -> str:
     """MJCF of the flight model: the UAV alone. No obstacles and no ground (collisions are analytic
     distances in `ttsjax.collision`; obstacles in the physics cost ~45 % of MJX throughput).
     Euler integrator (MuJoCo's semi-implicit default); contacts, constraints and the implicit-damping
@@ -123,7 +131,7 @@ def flight_model_xml(params: QuadParams = QuadParams()) -> str:
 """
 
 
-def flight_model(params: QuadParams = QuadParams()) -> mujoco.MjModel:
+def flight_model(params: QuadParams = DEFAULT_PARAMS) -> mujoco.MjModel:
     """The compiled flight model (`flight_model_xml`)."""
     return mujoco.MjModel.from_xml_string(flight_model_xml(params))
 
@@ -232,7 +240,8 @@ def rotor_thrusts(params: QuadParams, gains: ControllerGains, qpos: jnp.ndarray,
     rot_des = jnp.stack([jnp.cross(b2, b3), b2, b3], axis=1)
     thrust = jnp.dot(force, rot[:, 2])
 
-    # Lee et al. (2010): e_R = vee(R_d^T R - R^T R_d) / 2, e_w = w (w_d = 0), tau = -K e_R - K_w e_w + w x I w.
+    # Lee et al. (2010): e_R = vee(R_d^T R - R^T R_d) / 2, e_w = w (w_d = 0),
+    # tau = -K e_R - K_w e_w + w x I w.
     err = 0.5 * (rot_des.T @ rot - rot.T @ rot_des)
     e_rot = jnp.array([err[2, 1], err[0, 2], err[1, 0]])
     k_att = jnp.stack([gains.k_att, gains.k_att, gains.k_yaw])

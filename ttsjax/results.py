@@ -278,7 +278,13 @@ def read_run(out_dir) -> tuple[pa.Table | None, pa.Table | None, dict | None]:
     """(episodes, decisions, metrics) of a finished or running run; works mid-run (reads staged parts too).
     metrics is the stored metrics.json, None before the first consolidation."""
     out_dir = Path(out_dir)
-    eps, dec = _load(out_dir)
+    for attempt in range(3):  # a concurrent consolidation may delete a part between listing and reading it
+        try:
+            eps, dec = _load(out_dir)
+            break
+        except FileNotFoundError:
+            if attempt == 2:
+                raise
     mpath = out_dir / "metrics.json"
     return eps, dec, (json.loads(mpath.read_text()) if mpath.exists() else None)
 

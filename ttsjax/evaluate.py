@@ -1,0 +1,409 @@
+"""The closed decision loop: many episodes flown at once, decided step by step, scored as the baseline.
+
+One decision of one episode (pure; vmapped over the batch and jitted once per static config):
+  observe  five depth views at the UAV's pose, the assistant's hint;
+  decide   Explore (Par calls) -> Refine (Ser - 1 rounds) -> Select (the scorer);
+  act      fly the chosen waypoint for `decision_time` seconds in the physics engine, check every physics
+           step for a collision, then run the stop detector at the new position.
+A host proposer (a VLM server) replaces `decide` with one host call per round for the whole batch.
+
+When an episode ends (exactly, in this order of precedence, evaluated after each decision's flight):
+  "collision"     the UAV's sphere touched an obstacle or the ground at any physics step (it is left at the
+                  first such step; a collision is always a failure);
+  "success_stop"  the detector saw the target (front/down view, clear line of sight, < 18 m) and it is
+                  within 20 m of the UAV, and no far stop happened before. A detection of the target farther
+                  than 20 m away cannot happen with the default 18 m detector range; a false stop on a
+                  look-alike distractor (probability `false_stop_prob` per decision it is seen) farther than
+                  20 m from the target marks the episode "stopped early": it flies on but can't succeed;
+  "no_progress"   the distance to the target is not smaller than it was `no_progress_window` decisions ago;
+  "max_steps"     `max_decisions` decisions were taken.
+A terminal state is absorbing: the episode's state is frozen and masked out of every later decision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ttsjax import assistant, collision, depth as depth_lib, detector, flight, maps, objects, pipeline, proposers
+from ttsjax import metrics as M
+from ttsjax import results as R
+from ttsjax.episodes import Episode, episode_bearing
+from ttsjax.quadrotor import ControllerGains, QuadParams
+from ttsjax.scene import Geoms
+from ttsjax.scoring import noisy_goal
+
+TERM_RUNNING = -1
+TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps")
+T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS = range(4)
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`."""
+
+    proposer: str = "surrogate"
+    p_max: int = 3
+    s_max: int = 2
+    safety: str = "paper"
+    goal_mode: str = "oracle"
+    assistant: str = "L1"
+    safety_notice: bool = True
+    depth_backend: str = "jax"
+    resolution: int = 16
+    engine: str = "mjx"
+    decision_time: float = 5.0
+    max_decisions: int = 200
+    batch_size: int = 64
+    no_progress_window: int = 10
+    stop_range: float = 18.0
+    max_distractors: int = 4
+    geom_bucket: int = 256
+    path_bucket: int = 64
+
+    def __post_init__(self):
+        if self.assistant not in assistant.LEVELS:
+            raise ValueError(f"unknown assistant level {self.assistant!r}; valid: {assistant.LEVELS}")
+        if self.depth_backend not in depth_lib.BACKENDS:
+            raise ValueError(f"unknown depth backend {self.depth_backend!r}; valid: {depth_lib.BACKENDS}")
+        if self.engine not in flight.ENGINES:
+            raise ValueError(f"unknown flight engine {self.engine!r}; valid: {flight.ENGINES}")
+        if self.proposer not in proposers.PROPOSERS:
+            raise ValueError(f"unknown proposer {self.proposer!r}; valid: {sorted(proposers.PROPOSERS)}")
+        if not (1 <= self.resolution <= 256):
+            raise ValueError(f"resolution must be in 1..256, got {self.resolution}")
+        if self.max_decisions < 1 or self.batch_size < 1:
+            raise ValueError("max_decisions and batch_size must be >= 1")
+        pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode)
+
+
+@struct.dataclass
+class EvalParams:
+    """Traced evaluator parameters: sweeping them never recompiles."""
+
+    par: jax.Array
+    ser: jax.Array
+    score: pipeline.ScoreParams
+    proposer: Any
+    gains: ControllerGains
+    max_speed: jax.Array = 2.0
+    false_stop_prob: jax.Array = 0.0
+
+
+@struct.dataclass
+class EpisodeArrays:
+    """One episode on the device. geoms (G): target, distractors, then the map; owner (G,) -1 map, 0 target,
+    d >= 1 distractor d; target (3,) centre; distractors (D, 3) centres, distractor_valid (D,);
+    ref_path (P, 3), ref_valid (P,); bearing (3,) world direction of the instruction's bearing;
+    start_yaw (); host_id () int32 index for the host depth backend; real () False for batch padding."""
+
+    geoms: collision.DeviceGeoms
+    owner: jax.Array
+    target: jax.Array
+    distractors: jax.Array
+    distractor_valid: jax.Array
+    ref_path: jax.Array
+    ref_valid: jax.Array
+    bearing: jax.Array
+    start: flight.UAVState
+    host_id: jax.Array
+    real: jax.Array
+
+
+@struct.dataclass
+class LoopState:
+    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS."""
+
+    uav: flight.UAVState
+    step: jax.Array
+    active: jax.Array
+    termination: jax.Array
+    stop_index: jax.Array
+    stop_position: jax.Array
+    stopped_early: jax.Array
+    collision: jax.Array
+    tokens: jax.Array
+    dist_history: jax.Array
+    key: jax.Array
+
+
+@struct.dataclass
+class StepLog:
+    """What one decision logs per episode (batched): active before it, where it was taken, the decision,
+    where the UAV ended, whether it stopped."""
+
+    active: jax.Array
+    position: jax.Array
+    decision: pipeline.DecisionRecord
+    end_position: jax.Array
+    stop: jax.Array
+
+
+def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
+    """Host -> device form of one episode."""
+    target_g = ep.target.geoms("target")
+    parts = [target_g] + [d.geoms("distractor") for d in ep.distractors]
+    owner = np.concatenate([np.full(len(g), i, np.int32) for i, g in enumerate(parts)]
+                           + [np.full(len(maps.load_map(ep.scene).geoms), -1, np.int32)])
+    geoms = Geoms.concatenate(parts + [maps.load_map(ep.scene).geoms])
+    owner = np.concatenate([owner, np.full(pad_geoms - len(owner), -1, np.int32)])
+    dmax = config.max_distractors
+    dist = np.zeros((dmax, 3), np.float32)
+    dvalid = np.zeros(dmax, bool)
+    for i, d in enumerate(ep.distractors[:dmax]):
+        dist[i] = objects.object_centre(d.type, d.pos)
+        dvalid[i] = True
+    p = ep.reference_path
+    pmax = _bucket(len(p), config.path_bucket)
+    ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
+    world_yaw = ep.start_yaw - math.radians(round(episode_bearing(ep)))
+    bearing = np.array([math.cos(world_yaw), math.sin(world_yaw), 0.0], np.float32)
+    return EpisodeArrays(
+        geoms=collision.to_device_geoms(geoms, pad_geoms), owner=jnp.asarray(owner),
+        target=jnp.asarray(ep.target_position, jnp.float32), distractors=jnp.asarray(dist),
+        distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
+        ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
+        start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
+        host_id=jnp.int32(host_id), real=jnp.bool_(True))
+
+
+def _bucket(n: int, step: int) -> int:
+    return max(step, -(-n // step) * step)
+
+
+class Evaluator:
+    """Builds the jitted decision step for a static config and runs batches of episodes through it."""
+
+    def __init__(self, config: EvalConfig = EvalConfig(), quad: QuadParams = QuadParams(), host_proposer=None):
+        self.config = config
+        self.quad = quad
+        self.pipe = pipeline.PipelineConfig(config.p_max, config.s_max, config.safety, config.goal_mode)
+        self.proposer = host_proposer or proposers.make_proposer(config.proposer, **(
+            {"safety_notice": config.safety_notice} if config.proposer == "surrogate" else {}))
+        self.n_steps = max(1, int(round(config.decision_time / quad.timestep)))
+        self.fly = flight.make_flight(quad, config.engine, self.n_steps)
+        self.depth_host = None
+        if config.depth_backend == "mujoco":
+            self.depth_host = depth_lib.DepthHost(config.resolution)
+        self.depth_fn = depth_lib.make_depth_fn(config.depth_backend, config.resolution, host=self.depth_host)
+        self._observe = jax.jit(jax.vmap(self._observe_one))
+        self._act = jax.jit(jax.vmap(self._act_one, in_axes=(0, 0, 0, 0, 0, None)))
+        self._step = jax.jit(self._step_batch)
+        self._select = pipeline.make_select(self.pipe)
+
+    def default_params(self, par: int | None = None, ser: int | None = None) -> EvalParams:
+        par = self.config.p_max if par is None else par
+        ser = self.config.s_max if ser is None else ser
+        if not (1 <= par <= self.config.p_max and 1 <= ser <= self.config.s_max):
+            raise ValueError(f"par={par}, ser={ser} must be within 1..p_max={self.config.p_max}, "
+                             f"1..s_max={self.config.s_max}")
+        prop = self.proposer.default_params() if self.proposer.jax_native else None
+        return EvalParams(par=jnp.int32(par), ser=jnp.int32(ser), score=pipeline.ScoreParams(), proposer=prop,
+                          gains=ControllerGains(), max_speed=jnp.float32(2.0), false_stop_prob=jnp.float32(0.0))
+
+    # ---- the pure single-episode pieces -----------------------------------------------------------------
+    def _observe_one(self, ep: EpisodeArrays, state: LoopState) -> proposers.Observation:
+        pos, yaw = state.uav.position, state.uav.yaw
+        geom_arg = ep.host_id if self.config.depth_backend == "mujoco" else ep.geoms
+        depth = self.depth_fn(geom_arg, pos, yaw)
+        cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
+        hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth)
+        return proposers.Observation(position=pos, yaw=yaw, depth=depth, cam_pos=cam_pos, cam_mat=cam_mat,
+                                     fovy=jnp.float32(90.0), step=state.step, hint=hint, bearing=ep.bearing)
+
+    def _goal(self, key, ep, obs):
+        if self.config.goal_mode == "bearing":
+            return ep.bearing
+        if self.config.goal_mode == "estimate":
+            return noisy_goal(key, ep.target, obs.position)
+        return ep.target
+
+    def _decide_one(self, key, ep, obs, params: EvalParams):
+        k_goal, k_dec = jax.random.split(key)
+        info = proposers.EpisodeInfo(target=ep.target, distractors=ep.distractors,
+                                     distractor_valid=ep.distractor_valid)
+        geoms = ep.geoms if self.config.safety == "geometric" else None
+        return pipeline.explore_refine_select(k_dec, obs, info, self._goal(k_goal, ep, obs), self.proposer,
+                                              params.proposer, params.score, params.par, params.ser, self.pipe,
+                                              geoms=geoms)
+
+    def _act_one(self, key, ep: EpisodeArrays, state: LoopState, obs, decision, params: EvalParams):
+        cfg = self.config
+        waypoint = jnp.where(jnp.all(jnp.isfinite(decision.waypoint)), decision.waypoint, obs.position)
+        result = self.fly(state.uav, waypoint, params.gains, params.max_speed)
+        positions = jnp.concatenate([obs.position[None], result.positions])
+        hit = collision.first_collision(ep.geoms, positions, self.quad.body_radius)
+        collided = hit >= 0
+        end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
+        uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
+        cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
+        target_seen, distractor_seen = detector.detect(
+            ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
+            jnp.float32(90.0), cfg.resolution, cfg.stop_range)
+        false_stop = distractor_seen & (jax.random.uniform(key) < params.false_stop_prob)
+        stop = ~collided & (target_seen | false_stop)
+        near = jnp.linalg.norm(end_pos - ep.target) <= M.SUCCESS_RADIUS
+        first_stop = stop & (state.stop_index < 0)
+        stop_index = jnp.where(first_stop, state.step, state.stop_index)
+        stop_position = jnp.where(first_stop, end_pos, state.stop_position)
+        success = first_stop & near
+        stopped_early = state.stopped_early | (first_stop & ~near)
+        dist = jnp.linalg.norm(end_pos - ep.target)
+        w = cfg.no_progress_window
+        step = state.step + 1
+        past = state.dist_history[step % w]
+        no_progress = (step >= w) & (dist >= past)
+        history = state.dist_history.at[step % w].set(dist)
+        term = jnp.where(collided, T_COLLISION, jnp.where(success, T_SUCCESS, jnp.where(
+            no_progress, T_NO_PROGRESS, jnp.where(step >= cfg.max_decisions, T_MAX_STEPS, TERM_RUNNING))))
+        new = LoopState(uav=uav, step=step, active=term == TERM_RUNNING, termination=term, stop_index=stop_index,
+                        stop_position=stop_position, stopped_early=stopped_early,
+                        collision=state.collision | collided, tokens=state.tokens + decision.tokens,
+                        dist_history=history, key=state.key)
+        new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
+        return new, end_pos, stop
+
+    def _step_batch(self, eps: EpisodeArrays, state: LoopState, params: EvalParams):
+        """One decision for the whole batch (JAX-native proposer): observe, decide, act."""
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+        state = state.replace(key=keys[:, 0])
+        obs = jax.vmap(self._observe_one)(eps, state)
+        decision = jax.vmap(self._decide_one, in_axes=(0, 0, 0, None))(keys[:, 1], eps, obs, params)
+        new, end_pos, stop = jax.vmap(self._act_one, in_axes=(0, 0, 0, 0, 0, None))(
+            keys[:, 2], eps, state, obs, decision, params)
+        return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
+                            stop=stop)
+
+    def _host_step(self, eps, state, params, batch_episodes):
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+        state = state.replace(key=keys[:, 0])
+        obs = self._observe(eps, state)
+        obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
+        obs_host["instruction"] = [e.instruction for e in batch_episodes]
+        obs_host["episode_id"] = [e.episode_id for e in batch_episodes]
+        goal = eps.target if self.config.goal_mode != "bearing" else eps.bearing
+        decision = pipeline.explore_refine_select_host(
+            self.proposer, obs_host, obs, goal, params.score, int(params.par), int(params.ser), self.pipe,
+            self._select)
+        new, end_pos, stop = self._act(keys[:, 2], eps, state, obs, decision, params)
+        return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
+                            stop=stop)
+
+    # ---- batches -----------------------------------------------------------------------------------------
+    def init_state(self, eps: EpisodeArrays, seed: int, offset: int) -> LoopState:
+        b = eps.real.shape[0]
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(b) + offset)
+        dist0 = jnp.linalg.norm(eps.start.qpos[:, :3] - eps.target, axis=-1)
+        return LoopState(uav=eps.start, step=jnp.zeros(b, jnp.int32), active=eps.real,
+                         termination=jnp.full(b, TERM_RUNNING, jnp.int32), stop_index=jnp.full(b, -1, jnp.int32),
+                         stop_position=jnp.full((b, 3), jnp.nan, jnp.float32), stopped_early=jnp.zeros(b, bool),
+                         collision=jnp.zeros(b, bool), tokens=jnp.zeros(b, jnp.int32),
+                         dist_history=jnp.broadcast_to(dist0[:, None], (b, self.config.no_progress_window)),
+                         key=keys)
+
+    def stack_episodes(self, episodes: Sequence[Episode]) -> EpisodeArrays:
+        cfg = self.config
+        n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
+        pad = _bucket(n_geoms, cfg.geom_bucket)
+        pmax = _bucket(max(len(e.reference_path) for e in episodes), cfg.path_bucket)
+        cfg_p = dataclasses.replace(cfg, path_bucket=pmax)
+        items = [episode_arrays(e, i, cfg_p, pad) for i, e in enumerate(episodes)]
+        if self.depth_host is not None:
+            for i, e in enumerate(episodes):
+                self.depth_host.register(i, Geoms.concatenate([e.object_geoms(), maps.load_map(e.scene).geoms]))
+        fill = cfg.batch_size - len(items)
+        items += [items[0].replace(real=jnp.bool_(False))] * fill
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+    def run_batch(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0, offset: int = 0,
+                  on_decision: Callable[[int, int], None] | None = None):
+        """Fly a batch (<= batch_size) of episodes to the end. Returns (EpisodeRecords, decisions pa.Table)."""
+        if len(episodes) > self.config.batch_size:
+            raise ValueError(f"{len(episodes)} episodes exceed batch_size={self.config.batch_size}")
+        eps = self.stack_episodes(episodes)
+        state = self.init_state(eps, seed, offset)
+        logs = []
+        for d in range(self.config.max_decisions):
+            if self.proposer.jax_native:
+                state, log = self._step(eps, state, params)
+            else:
+                state, log = self._host_step(eps, state, params, episodes)
+            logs.append(jax.device_get(log))
+            n_active = int(np.asarray(state.active).sum())
+            if on_decision is not None:
+                on_decision(d + 1, n_active)
+            if n_active == 0:
+                break
+        return self._records(episodes, jax.device_get(state), logs)
+
+    def _records(self, episodes, state, logs):
+        n = len(episodes)
+        active = np.stack([lg.active for lg in logs], 1)[:n]                     # (n, S)
+        end = np.stack([lg.end_position for lg in logs], 1)[:n]
+        wp = np.stack([lg.decision.waypoint for lg in logs], 1)[:n]
+        records = []
+        for i, e in enumerate(episodes):
+            steps = int(active[i].sum())
+            path = np.concatenate([np.asarray(e.start_pos, float)[None], end[i, :steps]])
+            records.append(M.EpisodeRecord(
+                episode_id=e.episode_id, split=e.split, difficulty=e.difficulty, target=e.target_position,
+                reference_path=e.reference_path, reference_length=e.reference_length, path=path,
+                waypoints=wp[i, :steps], stop_index=int(state.stop_index[i]),
+                stop_position=state.stop_position[i], collision=bool(state.collision[i]),
+                termination=TERMINATIONS[int(state.termination[i])], tokens=int(state.tokens[i]),
+                decisions=steps))
+        dec = [lg.decision for lg in logs]
+        stack = lambda f: np.stack([f(x) for x in dec], 1)[:n]  # noqa: E731
+        table = R.decisions_from_arrays(
+            [e.episode_id for e in episodes], active, np.stack([lg.position for lg in logs], 1)[:n],
+            stack(lambda x: x.candidates),
+            {t: stack(lambda x, t=t: getattr(x.scores, t)) for t in R.SCORE_TERMS},
+            stack(lambda x: x.chosen), wp, stack(lambda x: x.tokens), np.stack([lg.stop for lg in logs], 1)[:n])
+        return records, table
+
+
+def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), params: EvalParams | None = None,
+             *, par: int | None = None, ser: int | None = None, out_dir=None, run_config: dict | None = None,
+             resume: bool = False, overwrite: bool = False, seed: int = 0, host_proposer=None, progress=None):
+    """Evaluate episodes in batches; optionally write a results folder (resumable). Returns
+    (records, metrics dict, timing dict)."""
+    ev = Evaluator(config, host_proposer=host_proposer)
+    params = params or ev.default_params(par, ser)
+    writer = None
+    todo = list(episodes)
+    if out_dir is not None:
+        writer = R.RunWriter(out_dir, run_config or {"eval": dataclasses.asdict(config)}, resume=resume,
+                             overwrite=overwrite)
+        done = writer.done_episode_ids()
+        todo = [e for e in episodes if e.episode_id not in done]
+    all_records = []
+    t0 = time.perf_counter()
+    compile_s = None
+    index = {e.episode_id: i for i, e in enumerate(episodes)}
+    for start in range(0, len(todo), config.batch_size):
+        batch = todo[start:start + config.batch_size]
+        tb = time.perf_counter()
+        offset = index[batch[0].episode_id]
+        records, table = ev.run_batch(batch, params, seed, offset,
+                                      on_decision=(lambda d, a: progress(len(all_records), d, a)) if progress
+                                      else None)
+        if compile_s is None:
+            compile_s = time.perf_counter() - tb
+        all_records += records
+        if writer is not None:
+            writer.append(records, table)
+        if progress:
+            progress(len(all_records), None, None)
+    wall = time.perf_counter() - t0
+    if writer is not None:
+        metrics = writer.finalize()
+    else:
+        metrics = M.compute_metrics(all_records) if all_records else {}
+    return all_records, metrics, {"wall_s": wall, "first_batch_s": compile_s or 0.0, "episodes": len(todo)}
