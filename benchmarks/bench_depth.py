@@ -54,7 +54,7 @@ def poses(b, extent, seed=0):
     return pos, rng.uniform(-np.pi, np.pi, b)
 
 
-def bench_depth(name, geoms, extent, b, res, chunk, repeats, with_unculled):
+def bench_depth(name, geoms, extent, b, res, chunk, tiles, slots, repeats, with_unculled):
     pos, yaw = poses(b, extent)
     g = len(geoms)
     pad = max(8, int(np.ceil(g / 64)) * 64)
@@ -62,7 +62,7 @@ def bench_depth(name, geoms, extent, b, res, chunk, repeats, with_unculled):
     jpos, jyaw = jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32)
     rays = b * 5 * res * res
     row = {"scene": name, "G": g, "B": b, "resolution": res, "rays": rays}
-    fn = jax.jit(jax.vmap(D.make_depth_fn("jax", res, chunk=chunk)))
+    fn = jax.jit(jax.vmap(D.make_depth_fn("jax", res, chunk=chunk, tiles=tiles, slots=slots)))
     t = time.perf_counter()
     culled = jax.block_until_ready(fn(dg, jpos, jyaw))
     row["jax_culled_compile_s"] = time.perf_counter() - t
@@ -78,7 +78,7 @@ def bench_depth(name, geoms, extent, b, res, chunk, repeats, with_unculled):
             host.register(i, geoms)  # cached: one MjModel, one MjData per episode
         ids = np.arange(b)
         host_out = host.render(ids, pos, yaw)
-        row[f"mj_multiRay_{threads}t_s"] = _time(lambda: host.render(ids, pos, yaw), repeats)
+        row[f"mj_multiRay_{threads}t_s"] = _time(lambda h=host, i=ids: h.render(i, pos, yaw), repeats)
         host.close()
     err = np.abs(np.asarray(culled) - host_out)
     row["jax_vs_mujoco_max_abs"] = float(err.max())
@@ -112,7 +112,9 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--res", type=int, default=32)
-    ap.add_argument("--chunk", type=int, default=8)
+    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--tiles", type=int, default=4)
+    ap.add_argument("--slots", type=int, default=4)
     ap.add_argument("--batches", type=int, nargs="+", default=[64, 256])
     ap.add_argument("--out", default=str(ROOT / "results/bench/depth.json"))
     args = ap.parse_args()
@@ -122,7 +124,7 @@ def main():
           f" | {'s/decision':>10} {'max|jax-C|':>10}")
     for name, geoms, extent in scenes(args.quick):
         for b in args.batches:
-            row = bench_depth(name, geoms, extent, b, args.res, args.chunk, repeats,
+            row = bench_depth(name, geoms, extent, b, args.res, args.chunk, args.tiles, args.slots, repeats,
                               with_unculled=(b == min(args.batches)))
             rows.append(row)
             full = row.get("jax_unculled_Mrays_per_s", float("nan"))
@@ -131,9 +133,11 @@ def main():
                   f" | {row['jax_culled_s']:>10.3f} {row['jax_vs_mujoco_max_abs']:>10.1e}", flush=True)
     coll = bench_collision(256 if args.quick else 1024, 200, 1000, 32, repeats)
     print(f"first_collision B={coll['B']} T={coll['T']} G={coll['G']}: culled {coll['culled_s']:.3f} s, "
-          f"unculled {coll['unculled_s']:.3f} s, identical={coll['results_identical']}, collided={coll['collided']}")
+          f"unculled {coll['unculled_s']:.3f} s, identical={coll['results_identical']}, "
+          f"collided={coll['collided']}")
     config = {"resolution": args.res, "fovy_deg": 90.0, "max_depth": 100.0, "chunk": args.chunk,
-              "batches": args.batches, "repeats": repeats, "poses": "xy uniform in the central 80% of the map, "
+              "tiles": args.tiles, "slots": args.slots, "batches": args.batches, "repeats": repeats,
+              "poses": "xy uniform in the central 80% of the map, "
               "z 2-40 m, yaw uniform", "timing": "best of repeats after one warm-up/compile call",
               "jax": jax.__version__, "mujoco": mujoco.__version__, "cpus": os.cpu_count(),
               "machine": platform.processor() or platform.machine(), "backend": jax.default_backend()}

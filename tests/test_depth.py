@@ -32,7 +32,8 @@ def _mj_ray_depth(m, d, pos, yaw, res=RES):
 def _poses(g):
     """Open-air poses, poses inside geoms of every type, and poses right next to cylinders."""
     rng = np.random.default_rng(5)
-    poses = [(np.array([*rng.uniform(-50, 50, 2), rng.uniform(1, 25)]), rng.uniform(-np.pi, np.pi)) for _ in range(4)]
+    poses = [(np.array([*rng.uniform(-50, 50, 2), rng.uniform(1, 25)]), rng.uniform(-np.pi, np.pi))
+             for _ in range(4)]
     for t in (2, 3, 5, 6):
         j = int(np.flatnonzero(g.type == t)[0])
         poses.append((g.pos[j] + 0.1, 0.3))  # inside
@@ -93,9 +94,11 @@ def test_culling_changes_no_pixel(scene):
     rng = np.random.default_rng(9)
     pos = jnp.asarray(np.column_stack([rng.uniform(-50, 50, (12, 2)), rng.uniform(0.5, 30, 12)]), jnp.float32)
     yaw = jnp.asarray(rng.uniform(-np.pi, np.pi, 12), jnp.float32)
-    culled = jax.jit(jax.vmap(D.make_depth_fn("jax", 16, chunk=4)))(dg, pos, yaw)
+    culled = jax.jit(jax.vmap(D.make_depth_fn("jax", 16, chunk=4, slots=2)))(dg, pos, yaw)
+    view_only = jax.jit(jax.vmap(D.make_depth_fn("jax", 16, chunk=8, tiles=1)))(dg, pos, yaw)
     full = jax.jit(jax.vmap(D.make_depth_fn("jax", 16, cull=False)))(dg, pos, yaw)
     assert np.abs(np.asarray(culled) - np.asarray(full)).max() <= 1e-6
+    assert np.abs(np.asarray(view_only) - np.asarray(full)).max() <= 1e-6
     assert 0.05 < float((culled < 100).mean()) < 0.95
 
 
@@ -126,3 +129,11 @@ def test_ground_only_and_unknown_backend():
     assert depth[0, 0].max() == 100  # top rows of the front view see the sky
     with pytest.raises(ValueError, match="valid"):
         D.make_depth_fn("optix")
+
+
+def test_no_geoms_at_all():
+    none = C.to_device_geoms(scene_lib.Geoms.empty())
+    depth = np.asarray(D.make_depth_fn("jax", 4)(none, jnp.array([0.0, 0, 10]), 0.0))
+    assert depth.shape == (5, 4, 4) and depth[4].max() < 100
+    traj = jnp.array([[0.0, 0, 2], [0, 0, 1], [0, 0, 0.2]])
+    assert int(C.first_collision(none, traj, 0.4)) == 2

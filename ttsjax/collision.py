@@ -5,7 +5,8 @@ distance of its centre to the primitive's surface minus `radius` (negative: pene
 `mujoco.mj_geomDistance` reports it for a sphere geom). The ground plane z = 0 is always present.
 
 Culling in `first_collision` is exact: a geom is skipped only when a lower bound on its distance over every
-position of the decision proves it cannot collide (see `first_collision`). Culling changes work, never results.
+position of the decision proves it cannot collide (see `first_collision`). Culling changes work, never
+results.
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def _to_numpy_rows(geoms: scene_lib.Geoms, pad_to: int | None) -> dict:
     mat = np.concatenate([geoms.rotation_matrices().astype(np.float32).reshape(g, 3, 3),
                           np.tile(np.eye(3, dtype=np.float32), (pad, 1, 1))])
     size = np.concatenate([np.asarray(geoms.size, np.float32).reshape(g, 3), np.zeros((pad, 3), np.float32)])
-    radius = np.concatenate([geoms.bounding_radius().astype(np.float32).reshape(g), np.zeros(pad, np.float32)])
+    radius = np.concatenate([geoms.bounding_radius().astype(np.float32).reshape(g),
+                             np.zeros(pad, np.float32)])
     valid = np.concatenate([np.ones(g, bool), np.zeros(pad, bool)])
     return dict(type=typ, pos=pos, mat=mat, size=size, radius=radius, valid=valid)
 
@@ -106,7 +108,8 @@ def _surface_distance(typ, size, local):
     zc = jnp.clip(z, -s1, s1)
     d_cap = jnp.sqrt(x * x + y * y + (z - zc) ** 2) - s0
     d_sph = jnp.sqrt(x * x + y * y + z * z) - s0
-    return jnp.where(typ == BOX, d_box, jnp.where(typ == CYLINDER, d_cyl, jnp.where(typ == CAPSULE, d_cap, d_sph)))
+    d_round = jnp.where(typ == CAPSULE, d_cap, d_sph)
+    return jnp.where(typ == BOX, d_box, jnp.where(typ == CYLINDER, d_cyl, d_round))
 
 
 def _local(geoms: DeviceGeoms, point):
@@ -118,7 +121,7 @@ def _local(geoms: DeviceGeoms, point):
 
 
 def signed_distance(geoms: DeviceGeoms, point, radius) -> jax.Array:
-    """(G,) signed distance (metres) from a sphere of `radius` at `point` (3,) to each geom; padding -> 1e9."""
+    """(G,) signed distance (metres) from a sphere of `radius` at `point` (3,) to each geom; padding: 1e9."""
     d = _surface_distance(geoms.type, geoms.size, _local(geoms, point)) - radius
     return jnp.where(geoms.valid, d, BIG)
 
@@ -130,7 +133,8 @@ def ground_distance(point, radius) -> jax.Array:
 
 def min_clearance(geoms: DeviceGeoms, point, radius) -> jax.Array:
     """Smallest signed distance (metres) from the UAV sphere to any geom or the ground."""
-    return jnp.minimum(jnp.min(signed_distance(geoms, point, radius), initial=BIG), ground_distance(point, radius))
+    nearest = jnp.min(signed_distance(geoms, point, radius), initial=BIG)
+    return jnp.minimum(nearest, ground_distance(point, radius))
 
 
 def _steps_clearance(geoms: DeviceGeoms, idx, positions, radius):
@@ -145,15 +149,18 @@ def first_collision(geoms: DeviceGeoms, positions, radius, chunk: int = 32):
     the ground (signed distance < 0), or -1 if none.
 
     Exact culling: with travel = max_t |p_t - p_0|, a geom at distance D from p_0 with bounding radius r
-    satisfies sd >= D - r - travel - radius at every step. Geoms are sorted by that bound and checked in chunks
-    of `chunk` (a static K); the loop stops as soon as the next chunk's smallest bound is >= 0, so every geom
-    that could collide is checked, however many there are (more than K only costs more iterations)."""
+    satisfies sd >= D - r - travel - radius at every step. Geoms are sorted by that bound and checked in
+    chunks of `chunk` (a static K); the loop stops as soon as the next chunk's smallest bound is >= 0, so
+    every geom that could collide is checked, however many there are (more than K only costs iterations)."""
     positions = jnp.asarray(positions)
     p0 = positions[0]
     travel = jnp.max(jnp.linalg.norm(positions - p0, axis=-1))
     lower = jnp.linalg.norm(geoms.pos - p0, axis=-1) - geoms.radius - travel - radius
     lower = jnp.where(geoms.valid, lower, jnp.inf)
     g = geoms.count
+    if g == 0:
+        hit = ground_distance(positions, radius) < 0
+        return jnp.where(hit.any(), jnp.argmax(hit), -1).astype(jnp.int32)
     k = min(chunk, g)
     n_chunks = -(-g // k)
     order = jnp.argsort(lower)
@@ -208,17 +215,21 @@ def random_geoms(seed: int, n: int, extent: float = 200.0, max_size: float = 12.
                            rgba=np.tile([0.5, 0.5, 0.5, 1.0], (n, 1)), category=cat)
 
 
+def _full_precision(values) -> str:
+    return " ".join(repr(float(v)) for v in values)  # scene.py writes 6 digits; tests compare to 1e-4 m
+
+
 def mujoco_xml(geoms: scene_lib.Geoms, uav_radius: float | None = None) -> str:
     """Minimal MJCF of the geoms on an infinite ground plane (MuJoCo C reference and host depth backend).
     With `uav_radius`, adds a free body 'uav' (position = qpos[:3]) holding a sphere geom 'uav' of that radius
-    (a free body, not a mocap one: MuJoCo generates no contacts between two bodies without degrees of freedom)."""
+    (a free body, not a mocap one: MuJoCo makes no contacts between two bodies without degrees of freedom)."""
     lines = []
     for i in range(len(geoms)):
         t = scene_lib.GEOM_NAMES[int(geoms.type[i])]
         n = {"sphere": 1, "capsule": 2, "cylinder": 2, "box": 3}[t]
-        f = lambda a: " ".join(repr(float(v)) for v in a)  # full precision: tests compare to 1e-4 m
-        lines.append(f'    <geom name="g{i}" type="{t}" size="{f(geoms.size[i][:n])}" pos="{f(geoms.pos[i])}" '
-                     f'quat="{f(geoms.quat[i])}" contype="1" conaffinity="2"/>')
+        size, pos = _full_precision(geoms.size[i][:n]), _full_precision(geoms.pos[i])
+        lines.append(f'    <geom name="g{i}" type="{t}" size="{size}" pos="{pos}" '
+                     f'quat="{_full_precision(geoms.quat[i])}" contype="1" conaffinity="2"/>')
     body = "\n".join(lines)
     uav = ""
     if uav_radius is not None:

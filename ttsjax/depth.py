@@ -12,11 +12,17 @@ from above (and upward from below), as mj_ray's plane with size 0.
 
 Backends (`make_depth_fn(backend=...)`):
   "jax":    `depth_fn(geoms: DeviceGeoms, pos (3,), yaw ()) -> (5, H, W)`, single episode, jit/vmap-able.
-            Exact culling, it changes no pixel: per view, geoms whose bounding sphere lies outside the view
-            frustum or beyond `max_depth` are dropped; the rest are sorted by a lower bound on their distance
-            (|centre - camera| - bounding radius) and intersected in chunks of a static K; the loop stops when
-            the next chunk's bound is >= the view's current largest pixel depth (no unprocessed geom can then
-            be nearer on any pixel). More than K relevant geoms only cost more iterations, never a result.
+            Exact culling, it changes no pixel (tested bitwise-close against the unculled caster):
+            1. per view, geoms whose bounding sphere lies outside the view frustum or beyond `max_depth` are
+               dropped; the rest are sorted by a lower bound on their distance (|centre - camera| - bounding
+               radius) and taken in chunks of a static M (`chunk`); the chunk loop stops when the next
+               chunk's bound is >= the view's current largest pixel depth (nothing unprocessed can then be
+               nearer on any pixel);
+            2. each view is split into `tiles` x `tiles` tiles, and a chunk's geoms are tested against each
+               tile's own frustum; each tile intersects only its survivors, `slots` at a time, in passes
+               until all are done. More survivors than M or `slots` cost passes, never a result.
+            Float32: against mj_ray (float64) pixels agree to ~1e-4 m; rays grazing a curved surface or an
+            edge are ill-conditioned and can differ by a few mm (a handful of pixels per million).
   "mujoco": `depth_fn(geom_id int32 (), pos (3,), yaw ()) -> (5, H, W)`: MuJoCo C `mj_multiRay` on the host,
             through one `jax.pure_callback` per batch (vmap_method="broadcast_all"), threaded over episodes.
             `geom_id` indexes models registered beforehand with `DepthHost.register(index, geoms)`, so the
@@ -35,7 +41,7 @@ import mujoco
 import numpy as np
 
 from ttsjax import scene as scene_lib
-from ttsjax.collision import BOX, CAPSULE, CYLINDER, SPHERE, DeviceGeoms, mujoco_xml
+from ttsjax.collision import BOX, CAPSULE, SPHERE, DeviceGeoms, mujoco_xml
 
 VIEW_NAMES = ("front", "left", "right", "rear", "down")
 _VIEW_YAW = (0.0, 0.5 * math.pi, -0.5 * math.pi, math.pi)
@@ -154,23 +160,90 @@ def _ground(origin, rays):
     return jnp.where(t >= 0, t, jnp.inf)
 
 
+def _tiling(resolution: int, tiles: int) -> int:
+    """Tiles per image side: the largest of `tiles`, ..., 1 that divides the resolution."""
+    return next(t for t in range(min(tiles, resolution), 0, -1) if resolution % t == 0)
+
+
+def _tile_edges(resolution: int, tiles: int, tan: float):
+    """(T*T, 4) tile bounds (u0, u1, w0, w1) in tangent space (u right, w up), tiles in row-major order."""
+    e = np.linspace(-tan, tan, tiles + 1)
+    rows = []
+    for ti in range(tiles):
+        for tj in range(tiles):
+            rows.append((e[tj], e[tj + 1], -e[ti + 1], -e[ti]))
+    return np.asarray(rows, np.float32)
+
+
+def _tile_pass(geoms: DeviceGeoms, idx, keep, origin, rays_tiled, cam, edges, slots: int):
+    """Nearest hit (V, T2, S2) of each tile's rays against the candidates whose bounding sphere meets the
+    tile's frustum.
+
+    idx (V, M) candidate geoms per view, keep (V, M) their view-level relevance; rays_tiled (V, T2, S2, 3);
+    cam (V, 3, 3) camera-to-world; edges (T2, 4). Each tile's candidates are packed into `slots` dense slots
+    per pass, and passes repeat until every tile's candidates are done (exact for any number)."""
+    c = geoms.pos[idx] - origin  # (V, M, 3)
+    rad = geoms.radius[idx]
+    x = jnp.einsum("vmi,vi->vm", c, cam[:, :, 0])[:, None]
+    y = jnp.einsum("vmi,vi->vm", c, cam[:, :, 1])[:, None]
+    f = -jnp.einsum("vmi,vi->vm", c, cam[:, :, 2])[:, None]
+    u0, u1, w0, w1 = (jnp.asarray(edges[:, i])[None, :, None] for i in range(4))
+    tol = (rad + 1e-3 * (1 + jnp.linalg.norm(c, axis=-1)))[:, None]  # float32 rounding margin
+    hit = ((x - u0 * f) >= -tol * jnp.sqrt(1 + u0 * u0)) & ((u1 * f - x) >= -tol * jnp.sqrt(1 + u1 * u1))
+    hit &= ((y - w0 * f) >= -tol * jnp.sqrt(1 + w0 * w0)) & ((w1 * f - y) >= -tol * jnp.sqrt(1 + w1 * w1))
+    mask = hit & keep[:, None]  # (V, T2, M)
+    rank = jnp.cumsum(mask, axis=-1) - 1
+    count = jnp.sum(mask, axis=-1)
+    lanes = jnp.arange(slots)
+
+    def cond(carry):
+        p, _ = carry
+        return p * slots < jnp.max(count)
+
+    def body(carry):
+        p, depth = carry
+        pick = mask[..., None] & ((rank - p * slots)[..., None] == lanes)  # (V, T2, M, slots)
+        geom = jnp.sum(jnp.where(pick, idx[:, None, :, None], 0), axis=2)  # (V, T2, slots)
+        used = jnp.any(pick, axis=2)
+        sub = jax.tree.map(lambda a: a[geom], geoms)
+        o = _to_local(sub.mat, origin - sub.pos)  # (V, T2, slots, 3)
+        d = _to_local(sub.mat[..., None, :, :], rays_tiled[:, :, None])  # (V, T2, slots, S2, 3)
+        t = ray_distance(sub.type[..., None], sub.size[..., None, :], o[..., None, :], d)
+        t = jnp.where((used & sub.valid)[..., None], t, jnp.inf)
+        return p + 1, jnp.minimum(depth, jnp.min(t, axis=2))
+
+    depth = jnp.full(rays_tiled.shape[:3], jnp.inf, jnp.float32)
+    _, depth = jax.lax.while_loop(cond, body, (jnp.int32(0), depth))
+    return depth
+
+
 def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: float = 100.0,
-               fovy_deg: float = 90.0, chunk: int = 32, cull: bool = True):
-    """(5, H, W) depth (metres) of one episode; see the module docstring for the exact culling."""
+               fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int = 4, slots: int = 4):
+    """(5, H, W) depth (metres) of one episode; see the module docstring for the exact culling.
+
+    Static config: `chunk` candidates per view per pass (M), `tiles` per image side, `slots` geoms per tile
+    per inner pass. None of them changes a result, only the work."""
     pos = jnp.asarray(pos, jnp.float32)
     _, mat = camera_frames(pos, jnp.asarray(yaw, jnp.float32))
     rays = world_rays(pos, yaw, resolution, fovy_deg).astype(jnp.float32)  # (5, N, 3)
+    tiles = _tiling(resolution, tiles) if cull else 1
+    side = resolution // tiles
+    # pixels grouped by tile: (5, T, S, T, S, 3) -> (5, T*T, S*S, 3)
+    rays = rays.reshape(5, tiles, side, tiles, side, 3).transpose(0, 1, 3, 2, 4, 5)
+    rays = rays.reshape(5, tiles * tiles, side * side, 3)
     depth0 = jnp.minimum(_ground(pos, rays), max_depth)
     g = geoms.count
+    if g == 0:
+        return depth0.reshape(5, resolution, resolution)
     k = min(chunk, g)
     n_chunks = -(-g // k)
     v = geoms.pos - pos  # (G, 3)
     dist = jnp.linalg.norm(v, axis=-1)
     lower = dist - geoms.radius
+    tan = math.tan(math.radians(fovy_deg) / 2)
     if cull:
         fwd, right, up = -mat[:, :, 2], mat[:, :, 0], mat[:, :, 1]  # (5, 3)
         vf, vr, vu = v @ fwd.T, v @ right.T, v @ up.T  # (G, 5)
-        tan = math.tan(math.radians(fovy_deg) / 2)
         # sphere vs the four side planes through the apex; the margin covers float32 rounding
         tol = geoms.radius[:, None] * math.sqrt(1 + tan * tan) + 1e-3 * (1 + dist[:, None])
         inside = (vf * tan - jnp.abs(vr) >= -tol) & (vf * tan - jnp.abs(vu) >= -tol)
@@ -184,18 +257,25 @@ def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: fl
         order = jnp.concatenate([order, jnp.broadcast_to(order[:, -1:], (5, pad))], axis=-1)
     key_sorted = jnp.concatenate([jnp.take_along_axis(key, order[:, :g], axis=-1),
                                   jnp.full((5, pad + 1), jnp.inf)], axis=-1)
+    edges = _tile_edges(resolution, tiles, tan)
 
     def cond(carry):
         c, depth = carry
         nxt = jax.lax.dynamic_index_in_dim(key_sorted, c * k, axis=1, keepdims=False)
-        return (c < n_chunks) & jnp.any(nxt < jnp.max(depth, axis=-1))
+        return (c < n_chunks) & jnp.any(nxt < jnp.max(depth, axis=(1, 2)))
 
     def body(carry):
         c, depth = carry
         idx = jax.lax.dynamic_slice_in_dim(order, c * k, k, axis=1)
-        return c + 1, jnp.minimum(depth, _chunk_depth(geoms, idx, pos, rays))
+        if cull and tiles > 1:
+            keys = jax.lax.dynamic_slice_in_dim(key_sorted, c * k, k, axis=1)
+            near = _tile_pass(geoms, idx, keys < jnp.inf, pos, rays, mat, edges, slots)
+        else:
+            near = _chunk_depth(geoms, idx, pos, rays.reshape(5, -1, 3)).reshape(depth.shape)
+        return c + 1, jnp.minimum(depth, near)
 
     _, depth = jax.lax.while_loop(cond, body, (jnp.int32(0), depth0))
+    depth = depth.reshape(5, tiles, tiles, side, side).transpose(0, 1, 3, 2, 4)
     return depth.reshape(5, resolution, resolution)
 
 
@@ -232,14 +312,17 @@ class DepthHost:
     obstacles; `render(ids (B,), pos (B, 3), yaw (B,))` casts every episode's five views on a pool of
     `threads` threads and returns (B, 5, H, W) float32."""
 
-    def __init__(self, resolution: int = 32, max_depth: float = 100.0, fovy_deg: float = 90.0, threads: int = 2):
-        self.resolution, self.max_depth, self.fovy_deg, self.threads = resolution, max_depth, fovy_deg, threads
+    def __init__(self, resolution: int = 32, max_depth: float = 100.0, fovy_deg: float = 90.0,
+                 threads: int = 2):
+        self.resolution, self.max_depth, self.fovy_deg = resolution, max_depth, fovy_deg
+        self.threads = threads
         self._models: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
         self._cache: dict[bytes, mujoco.MjModel] = {}
         self._pool = concurrent.futures.ThreadPoolExecutor(threads) if threads > 1 else None
 
     def register(self, index: int, geoms: scene_lib.Geoms) -> None:
-        key = b"".join(np.ascontiguousarray(a).tobytes() for a in (geoms.type, geoms.pos, geoms.quat, geoms.size))
+        fields = (geoms.type, geoms.pos, geoms.quat, geoms.size)
+        key = b"".join(np.ascontiguousarray(a).tobytes() for a in fields)
         if key not in self._cache:
             self._cache[key] = build_host_model(geoms)[0]
         m = self._cache[key]
@@ -253,7 +336,8 @@ class DepthHost:
             out[b] = render_depth_host(m, d, pos[b], yaw[b], self.resolution, self.max_depth, self.fovy_deg)
 
     def render(self, ids, pos, yaw) -> np.ndarray:
-        ids, pos, yaw = np.asarray(ids).reshape(-1), np.asarray(pos, np.float64).reshape(-1, 3), np.asarray(yaw).reshape(-1)
+        ids, yaw = np.asarray(ids).reshape(-1), np.asarray(yaw).reshape(-1)
+        pos = np.asarray(pos, np.float64).reshape(-1, 3)
         missing = set(int(i) for i in ids) - set(self._models)
         if missing:
             raise KeyError(f"DepthHost: geometry ids {sorted(missing)[:5]} were never registered")
@@ -264,7 +348,7 @@ class DepthHost:
         else:
             edges = np.linspace(0, b, self.threads + 1).astype(int)
             futs = [self._pool.submit(self._render_range, ids, pos, yaw, out, lo, hi)
-                    for lo, hi in zip(edges[:-1], edges[1:])]
+                    for lo, hi in zip(edges[:-1], edges[1:], strict=True)]
             for f in futs:
                 f.result()
         return out
@@ -274,23 +358,26 @@ class DepthHost:
             self._pool.shutdown()
 
 
-def make_depth_fn(backend: str = "jax", resolution: int = 32, max_depth: float = 100.0, fovy_deg: float = 90.0,
-                  chunk: int = 32, cull: bool = True, host: DepthHost | None = None) -> Callable:
+def make_depth_fn(backend: str = "jax", resolution: int = 32, max_depth: float = 100.0,
+                  fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int = 4,
+                  slots: int = 4, host: DepthHost | None = None) -> Callable:
     """A single-episode depth function `(geometry, pos (3,), yaw ()) -> (5, H, W)` float32 metres.
 
-    backend "jax": geometry is a `DeviceGeoms`; `chunk` is the static K of the culled loop, `cull=False`
-    intersects every geom (the reference for the culling test).
+    backend "jax": geometry is a `DeviceGeoms`; `chunk` (candidates per view per pass), `tiles` (per image
+    side; 1 = view-level culling only) and `slots` (geoms per tile per pass) are static and change only the
+    work; `cull=False` intersects every geom with every ray (the reference for the culling test).
     backend "mujoco": geometry is an int32 id registered in `host` (a `DepthHost` of the same resolution);
     jit/vmap-able, a vmapped batch makes one host call."""
     if backend == "jax":
         def depth_fn(geoms, pos, yaw):
-            return cast_depth(geoms, pos, yaw, resolution, max_depth, fovy_deg, chunk, cull)
+            return cast_depth(geoms, pos, yaw, resolution, max_depth, fovy_deg, chunk, cull, tiles, slots)
         return depth_fn
     if backend == "mujoco":
         if host is None:
             host = DepthHost(resolution, max_depth, fovy_deg)
         if (host.resolution, host.max_depth, host.fovy_deg) != (resolution, max_depth, fovy_deg):
-            raise ValueError("make_depth_fn: the DepthHost's resolution/max_depth/fovy differ from the request")
+            raise ValueError("make_depth_fn: the DepthHost's resolution/max_depth/fovy differ from the "
+                             "request")
 
         def _host(ids, pos, yaw):
             lead = np.shape(ids)
@@ -298,7 +385,8 @@ def make_depth_fn(backend: str = "jax", resolution: int = 32, max_depth: float =
             return out.reshape(lead + (5, resolution, resolution))
 
         def depth_fn(geom_id, pos, yaw):
-            geom_id, pos, yaw = jnp.asarray(geom_id, jnp.int32), jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32)
+            geom_id, yaw = jnp.asarray(geom_id, jnp.int32), jnp.asarray(yaw, jnp.float32)
+            pos = jnp.asarray(pos, jnp.float32)
             shape = jax.ShapeDtypeStruct(geom_id.shape + (5, resolution, resolution), jnp.float32)
             return jax.pure_callback(_host, shape, geom_id, pos, yaw, vmap_method="broadcast_all")
 

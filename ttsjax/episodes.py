@@ -25,14 +25,17 @@ from ttsjax import objects, planner
 from ttsjax import scene as sc
 
 EPISODE_FORMAT = "ttsjax.episode/1"
-EPISODES_DIR = Path(os.environ.get("TTSJAX_EPISODES_DIR", Path(__file__).resolve().parents[1] / "scenes" / "episodes"))
+EPISODES_DIR = Path(
+    os.environ.get("TTSJAX_EPISODES_DIR", Path(__file__).resolve().parents[1] / "scenes" / "episodes")
+)
 EASY_MAX_LENGTH = 250.0  # metres; easy iff reference_length <= this (the baseline's split)
 STOP_RANGE = 18.0  # metres; the baseline's stop detector fires below this depth to the target
 
 INSTRUCTION_TEMPLATE = (
-    "There is a target in the {orientation} of uav. Using your front as the x-axis and your right as the y-axis, "
-    "The target is at a yaw angle of {angle} degrees from you. {description} Please control the drone and find "
-    "the target."
+    "There is a target in the {orientation} of uav. "
+    "Using your front as the x-axis and your right as the y-axis, "
+    "The target is at a yaw angle of {angle} degrees from you. "
+    "{description} Please control the drone and find the target."
 )
 
 
@@ -42,7 +45,7 @@ class EpisodeFormatError(sc.SceneFormatError):
 
 @dataclasses.dataclass(frozen=True)
 class ObjectInstance:
-    """An object placed in a map: catalogue type, centre of its base on the ground `pos` (3,), yaw (radians)."""
+    """An object placed in a map: catalogue type, centre of its base on the ground `pos` (3,), yaw (rad)."""
 
     type: str
     pos: np.ndarray
@@ -92,14 +95,25 @@ class Episode:
 
     def object_geoms(self) -> sc.Geoms:
         """Target and distractor geoms, categories "target" and "distractor"."""
-        return sc.Geoms.concatenate([self.target.geoms("target")] + [d.geoms("distractor") for d in self.distractors])
+        return sc.Geoms.concatenate(
+            [self.target.geoms("target")] + [d.geoms("distractor") for d in self.distractors]
+        )
 
     def to_dict(self) -> dict:
-        return {"format": EPISODE_FORMAT, "episode_id": self.episode_id, "split": self.split, "scene": self.scene,
-                "start_pos": _r(self.start_pos), "start_yaw": round(float(self.start_yaw), 4),
-                "target": self.target.to_dict(), "distractors": [d.to_dict() for d in self.distractors],
-                "instruction": self.instruction, "reference_path": [_r(p) for p in self.reference_path],
-                "reference_length": round(float(self.reference_length), 2), "difficulty": self.difficulty}
+        return {
+            "format": EPISODE_FORMAT,
+            "episode_id": self.episode_id,
+            "split": self.split,
+            "scene": self.scene,
+            "start_pos": _r(self.start_pos),
+            "start_yaw": round(float(self.start_yaw), 4),
+            "target": self.target.to_dict(),
+            "distractors": [d.to_dict() for d in self.distractors],
+            "instruction": self.instruction,
+            "reference_path": [_r(p) for p in self.reference_path],
+            "reference_length": round(float(self.reference_length), 2),
+            "difficulty": self.difficulty,
+        }
 
     def validate(self, where: str | None = None, known_scenes=None) -> None:
         """Raise EpisodeFormatError naming the field and the problem."""
@@ -117,9 +131,14 @@ class Episode:
         _check_vec(fail, "start_pos", self.start_pos, 3)
         if not math.isfinite(self.start_yaw):
             fail("start_yaw", "is not finite")
-        for name, obj in [("target", self.target)] + [(f"distractors[{i}]", d) for i, d in enumerate(self.distractors)]:
+        for name, obj in [("target", self.target)] + [
+            (f"distractors[{i}]", d) for i, d in enumerate(self.distractors)
+        ]:
             if obj.type not in objects.CATALOGUE:
-                fail(f"{name}.type", f"= {obj.type!r} is not an object type; valid: {sorted(objects.CATALOGUE)}")
+                fail(
+                    f"{name}.type",
+                    f"= {obj.type!r} is not an object type; valid: {sorted(objects.CATALOGUE)}",
+                )
             _check_vec(fail, f"{name}.pos", obj.pos, 3)
             if not math.isfinite(obj.yaw):
                 fail(f"{name}.yaw", "is not finite")
@@ -131,12 +150,20 @@ class Episode:
         if np.linalg.norm(path[0] - self.start_pos) > 0.05:
             fail("reference_path", f"starts at {path[0].tolist()}, not at start_pos {list(self.start_pos)}")
         length = planner.path_length(path)
-        if not (math.isfinite(self.reference_length) and abs(self.reference_length - length) <= 0.05 + 1e-4 * length):
-            fail("reference_length", f"= {self.reference_length} does not match the path's length {length:.2f}")
+        if not (
+            math.isfinite(self.reference_length)
+            and abs(self.reference_length - length) <= 0.05 + 1e-4 * length
+        ):
+            fail(
+                "reference_length", f"= {self.reference_length} does not match the path's length {length:.2f}"
+            )
         expected = difficulty_of(self.reference_length)
         if self.difficulty != expected:
-            fail("difficulty", f"= {self.difficulty!r} is inconsistent with reference_length "
-                               f"{self.reference_length:.2f} m (expected {expected!r}; easy iff <= {EASY_MAX_LENGTH} m)")
+            fail(
+                "difficulty",
+                f"= {self.difficulty!r} is inconsistent with reference_length "
+                f"{self.reference_length:.2f} m (expected {expected!r}; easy iff <= {EASY_MAX_LENGTH} m)",
+            )
 
 
 def _r(v, nd: int = 2) -> list:
@@ -160,9 +187,9 @@ def difficulty_of(reference_length: float) -> str:
 
 
 def instruction_bearing(start_pos, start_yaw: float, end_pos) -> tuple[str, float]:
-    """(orientation words, yaw angle in degrees) of `end_pos` seen from the start pose, in the UAV's body frame
-    (x forward, y right): a point to the right has a positive angle. As in the baseline, a side word is used
-    when its body-axis component exceeds 0.4 of the 3-D distance ("right front", "left", "back")."""
+    """(orientation words, yaw angle in degrees) of `end_pos` seen from the start pose, in the UAV's body
+    frame (x forward, y right): a point to the right has a positive angle. As in the baseline, a side
+    word is used when its body-axis component exceeds 0.4 of the 3-D distance ("right front", "left")."""
     d = np.asarray(end_pos, float) - np.asarray(start_pos, float)
     c, s = math.cos(start_yaw), math.sin(start_yaw)
     fwd, right = d[0] * c + d[1] * s, d[0] * s - d[1] * c
@@ -172,7 +199,9 @@ def instruction_bearing(start_pos, start_yaw: float, end_pos) -> tuple[str, floa
     ahead = "front" if fwd > 0.4 * norm else "back" if fwd < -0.4 * norm else ""
     words = " ".join(w for w in (side, ahead) if w)
     if not words:  # nearly vertical displacement: the baseline leaves this empty; name the larger component
-        words = ("right" if right > 0 else "left") if abs(right) >= abs(fwd) else ("front" if fwd > 0 else "back")
+        words = (
+            ("right" if right > 0 else "left") if abs(right) >= abs(fwd) else ("front" if fwd > 0 else "back")
+        )
     return words, angle
 
 
@@ -184,8 +213,9 @@ def object_sentence(type_name: str) -> str:
 
 def make_instruction(start_pos, start_yaw: float, end_pos, target_type: str) -> str:
     words, angle = instruction_bearing(start_pos, start_yaw, end_pos)
-    return INSTRUCTION_TEMPLATE.format(orientation=words, angle=f"{float(round(angle)) + 0.0:.1f}",
-                                       description=object_sentence(target_type))
+    return INSTRUCTION_TEMPLATE.format(
+        orientation=words, angle=f"{float(round(angle)) + 0.0:.1f}", description=object_sentence(target_type)
+    )
 
 
 def episode_bearing(episode: Episode) -> float:
@@ -207,8 +237,19 @@ def episode_from_dict(d: dict, where: str = "<episode>", known_scenes=None) -> E
         where = f"{where} (episode {d['episode_id']!r})"
     if d.get("format", EPISODE_FORMAT) != EPISODE_FORMAT:
         fail("format", f"= {d.get('format')!r}, expected {EPISODE_FORMAT!r}")
-    for key in ("episode_id", "split", "scene", "start_pos", "start_yaw", "target", "distractors", "instruction",
-                "reference_path", "reference_length", "difficulty"):
+    for key in (
+        "episode_id",
+        "split",
+        "scene",
+        "start_pos",
+        "start_yaw",
+        "target",
+        "distractors",
+        "instruction",
+        "reference_path",
+        "reference_length",
+        "difficulty",
+    ):
         if key not in d:
             raise EpisodeFormatError(f"{where}: missing field '{key}'")
 
@@ -231,8 +272,12 @@ def episode_from_dict(d: dict, where: str = "<episode>", known_scenes=None) -> E
             if k not in v:
                 raise EpisodeFormatError(f"{where}: missing field '{field}.{k}'")
         if v["type"] not in objects.CATALOGUE:
-            fail(f"{field}.type", f"= {v['type']!r} is not an object type; valid: {sorted(objects.CATALOGUE)}")
-        return ObjectInstance(type=v["type"], pos=vec(f"{field}.pos", v["pos"], 3), yaw=number(f"{field}.yaw", v["yaw"]))
+            fail(
+                f"{field}.type", f"= {v['type']!r} is not an object type; valid: {sorted(objects.CATALOGUE)}"
+            )
+        return ObjectInstance(
+            type=v["type"], pos=vec(f"{field}.pos", v["pos"], 3), yaw=number(f"{field}.yaw", v["yaw"])
+        )
 
     if not isinstance(d["distractors"], list):
         fail("distractors", "must be a list")
@@ -240,12 +285,18 @@ def episode_from_dict(d: dict, where: str = "<episode>", known_scenes=None) -> E
     if not (isinstance(path, list) and len(path) >= 2):
         fail("reference_path", "must be a list of at least 2 points [x, y, z]")
     ep = Episode(
-        episode_id=d["episode_id"], split=d["split"], scene=d["scene"], start_pos=vec("start_pos", d["start_pos"], 3),
-        start_yaw=number("start_yaw", d["start_yaw"]), target=obj("target", d["target"]),
+        episode_id=d["episode_id"],
+        split=d["split"],
+        scene=d["scene"],
+        start_pos=vec("start_pos", d["start_pos"], 3),
+        start_yaw=number("start_yaw", d["start_yaw"]),
+        target=obj("target", d["target"]),
         distractors=tuple(obj(f"distractors[{i}]", v) for i, v in enumerate(d["distractors"])),
         instruction=d["instruction"],
         reference_path=np.stack([vec(f"reference_path[{i}]", p, 3) for i, p in enumerate(path)]),
-        reference_length=number("reference_length", d["reference_length"]), difficulty=d["difficulty"])
+        reference_length=number("reference_length", d["reference_length"]),
+        difficulty=d["difficulty"],
+    )
     ep.validate(where, known_scenes=known_scenes)
     return ep
 
@@ -283,14 +334,16 @@ def load_episodes(path, check_scenes: bool = True) -> list[Episode]:
             raise EpisodeFormatError(f"{where}: not valid JSON ({e})") from None
         ep = episode_from_dict(d, where, known_scenes=known)
         if ep.episode_id in seen:
-            raise EpisodeFormatError(f"{where}: field 'episode_id' = {ep.episode_id!r} repeats line {seen[ep.episode_id]}")
+            raise EpisodeFormatError(
+                f"{where}: field 'episode_id' = {ep.episode_id!r} repeats line {seen[ep.episode_id]}"
+            )
         seen[ep.episode_id] = n
         episodes.append(ep)
     return episodes
 
 
 def save_episodes(path, episodes) -> None:
-    """Write episodes as gzip JSON lines, atomically and byte-reproducibly (no timestamp in the gzip header)."""
+    """Write episodes as gzip JSON lines, atomically and byte-reproducibly (no timestamp in the header)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     body = "".join(json.dumps(e.to_dict(), separators=(",", ":")) + "\n" for e in episodes).encode("utf-8")
@@ -312,11 +365,10 @@ def _load_split_cached(name: str) -> tuple[Episode, ...]:
 
 
 def load_split(name: str) -> list[Episode]:
-    """The committed episodes of split `name` (cached). Unknown names raise KeyError listing the valid ones."""
+    """The committed episodes of split `name` (cached). Unknown names raise KeyError listing valid ones."""
     if name not in SPLITS:
         raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}")
     return list(_load_split_cached(name))
-
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -409,7 +461,9 @@ def _footprint_radius(g: sc.Geoms, base) -> float:
 def _open_ground(grid: planner.HeightGrid, xy, radius: float) -> bool:
     """Nothing within the grid's clearance of a disc of `radius` about xy (street or lawn)."""
     ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    pts = np.concatenate([np.asarray(xy)[None, :2], np.asarray(xy)[:2] + radius * np.stack([np.cos(ang), np.sin(ang)], -1)])
+    pts = np.concatenate(
+        [np.asarray(xy)[None, :2], np.asarray(xy)[:2] + radius * np.stack([np.cos(ang), np.sin(ang)], -1)]
+    )
     return bool(np.all(grid.top_at(pts) == 0.0))
 
 
@@ -452,8 +506,15 @@ def _sample_objects(rng, scene, grid, target_type, distractor_pool, cfg: GenConf
     return tgt, tuple(distractors)
 
 
-def generate_episode(split: str, index: int, scene_name: str, target_pool, seed: int,
-                     cfg: GenConfig = GenConfig(), cache: _MapCache | None = None) -> Episode:
+def generate_episode(
+    split: str,
+    index: int,
+    scene_name: str,
+    target_pool,
+    seed: int,
+    cfg: GenConfig = GenConfig(),
+    cache: _MapCache | None = None,
+) -> Episode:
     """Episode `index` of `split` on map `scene_name`, from its own random stream (seed, split, index).
 
     Raises RuntimeError if no valid episode is found within `cfg.attempts` tries."""
@@ -474,7 +535,9 @@ def generate_episode(split: str, index: int, scene_name: str, target_pool, seed:
         if placed is None:
             continue
         target, distractors = placed
-        obj_geoms = sc.Geoms.concatenate([target.geoms("target")] + [d.geoms("distractor") for d in distractors])
+        obj_geoms = sc.Geoms.concatenate(
+            [target.geoms("target")] + [d.geoms("distractor") for d in distractors]
+        )
         ogrid = grid.with_geoms(obj_geoms)
         centre = objects.object_centre(target.type, target.pos)
         # end point: near the target, in free space, with a clear line of sight to the target's centre
@@ -500,8 +563,9 @@ def generate_episode(split: str, index: int, scene_name: str, target_pool, seed:
         if not np.array_equal(free, ofree):  # an object reaches the cruise level: rebuild the graph
             graph = None
         try:
-            field = planner.distance_field(ogrid, end[:2], level, pc.vertical_margin,
-                                           limit=cfg.path_length[1] + 20.0, graph=graph)
+            field = planner.distance_field(
+                ogrid, end[:2], level, pc.vertical_margin, limit=cfg.path_length[1] + 20.0, graph=graph
+            )
         except planner.NoPathError:
             continue
         start_alt = rng.uniform(cfg.start_alt[0], min(cfg.start_alt[1], level))
@@ -510,7 +574,7 @@ def generate_episode(split: str, index: int, scene_name: str, target_pool, seed:
         if not len(rc):
             continue
         xy = ogrid.to_world(rc)
-        ok = (np.linalg.norm(xy - target.pos[:2], axis=-1) >= cfg.min_start_distance)
+        ok = np.linalg.norm(xy - target.pos[:2], axis=-1) >= cfg.min_start_distance
         x0, y0, x1, y1 = scene.extent
         b = cfg.border
         ok &= (xy[:, 0] >= x0 + b) & (xy[:, 0] <= x1 - b) & (xy[:, 1] >= y0 + b) & (xy[:, 1] <= y1 - b)
@@ -527,13 +591,26 @@ def generate_episode(split: str, index: int, scene_name: str, target_pool, seed:
             continue
         start_yaw = round(float(rng.uniform(-np.pi, np.pi)), 4)
         target = ObjectInstance(target.type, np.round(target.pos, 2) + 0.0, round(target.yaw, 4))
-        distractors = tuple(ObjectInstance(d.type, np.round(d.pos, 2) + 0.0, round(d.yaw, 4)) for d in distractors)
+        distractors = tuple(
+            ObjectInstance(d.type, np.round(d.pos, 2) + 0.0, round(d.yaw, 4)) for d in distractors
+        )
         length = round(length, 2)
-        return Episode(episode_id=f"{split}-{index:05d}", split=split, scene=scene_name, start_pos=path[0].copy(),
-                       start_yaw=start_yaw, target=target, distractors=distractors,
-                       instruction=make_instruction(path[0], start_yaw, path[-1], target.type), reference_path=path,
-                       reference_length=length, difficulty=difficulty_of(length))
-    raise RuntimeError(f"no valid episode {split}-{index:05d} on map {scene_name!r} after {cfg.attempts} attempts")
+        return Episode(
+            episode_id=f"{split}-{index:05d}",
+            split=split,
+            scene=scene_name,
+            start_pos=path[0].copy(),
+            start_yaw=start_yaw,
+            target=target,
+            distractors=distractors,
+            instruction=make_instruction(path[0], start_yaw, path[-1], target.type),
+            reference_path=path,
+            reference_length=length,
+            difficulty=difficulty_of(length),
+        )
+    raise RuntimeError(
+        f"no valid episode {split}-{index:05d} on map {scene_name!r} after {cfg.attempts} attempts"
+    )
 
 
 def split_jobs(name: str, seed: int | None = None) -> list[tuple]:
@@ -553,12 +630,14 @@ def _run_job(job) -> Episode:
     return generate_episode(*job)
 
 
-def generate_split(name: str, seed: int | None = None, processes: int = 1, parent: list[Episode] | None = None
-                   ) -> list[Episode]:
+def generate_split(
+    name: str, seed: int | None = None, processes: int = 1, parent: list[Episode] | None = None
+) -> list[Episode]:
     """All episodes of split `name` (deterministic for a seed; the default is the split's own seed).
 
     A CI split takes `size` episodes of its parent (the `parent` list if given, else the committed file,
-    else the parent's first 64 episodes regenerated): the first size/2 easy and size/2 hard ones in id order."""
+    else the parent's first 64 episodes regenerated): the first size/2 easy and size/2 hard ones in id
+    order."""
     spec = SPLITS[name] if name in SPLITS else None
     if spec is None:
         raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}")
@@ -571,9 +650,9 @@ def generate_split(name: str, seed: int | None = None, processes: int = 1, paren
         easy = [e for e in parent if e.difficulty == "easy"]
         hard = [e for e in parent if e.difficulty == "hard"]
         k = spec.size // 2
-        pick = easy[:k] + hard[:spec.size - min(k, len(easy))]
+        pick = easy[:k] + hard[: spec.size - min(k, len(easy))]
         ids = {e.episode_id for e in pick}
-        pick = (pick + [e for e in parent if e.episode_id not in ids])[:spec.size]
+        pick = (pick + [e for e in parent if e.episode_id not in ids])[: spec.size]
         pick.sort(key=lambda e: e.episode_id)
         return [dataclasses.replace(e, split=name) for e in pick]
     jobs = split_jobs(name, seed)

@@ -371,10 +371,11 @@ class Evaluator:
 
 def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), params: EvalParams | None = None,
              *, par: int | None = None, ser: int | None = None, out_dir=None, run_config: dict | None = None,
-             resume: bool = False, overwrite: bool = False, seed: int = 0, host_proposer=None, progress=None):
+             resume: bool = False, overwrite: bool = False, seed: int = 0, host_proposer=None, progress=None,
+             evaluator: Evaluator | None = None):
     """Evaluate episodes in batches; optionally write a results folder (resumable). Returns
-    (records, metrics dict, timing dict)."""
-    ev = Evaluator(config, host_proposer=host_proposer)
+    (records, metrics dict, timing dict). `progress(done, decision, active)` is called after every decision."""
+    ev = evaluator or Evaluator(config, host_proposer=host_proposer)
     params = params or ev.default_params(par, ser)
     writer = None
     todo = list(episodes)

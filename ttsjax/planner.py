@@ -2,8 +2,8 @@
 
 The reference path of an episode is built in four steps:
 
-1. `HeightGrid`: the scene is rasterised onto a 2-D grid of square cells (`cell` metres). Each cell holds the
-   highest top (z, metres) of any geom whose footprint lies within `clearance` metres of any point of the cell,
+1. `HeightGrid`: the scene is rasterised onto a 2-D grid of square cells (`cell` metres). Each cell holds
+   the highest top (z, metres) of any geom whose footprint lies within `clearance` metres of the cell,
    so the grid is the obstacle map already inflated by the clearance. Footprints are exact for upright geoms
    (rotated rectangles, circles) and the xy bounding box for tilted ones; a geom blocks its whole column from
    the ground to its top (nothing is flown under).
@@ -13,9 +13,9 @@ The reference path of an episode is built in four steps:
    which is also what episode generation needs to draw starts at a given path distance; A* would only speed
    up a single query, and a single query here takes tens of milliseconds.
 3. The cell path is shortened by line-of-sight shortcuts on the same free grid.
-4. The 3-D path is: start -> vertical climb (or descent) to `h` -> the horizontal path -> vertical descent to the
-   end point. It is checked against the exact geoms (analytic distance, samples every `sample_step` metres):
-   every sample must keep `min_clearance` metres from every geom.
+4. The 3-D path is: start -> vertical climb (or descent) to `h` -> the horizontal path -> vertical descent
+   to the end point. It is checked against the exact geoms (analytic distance, samples every `sample_step`
+   metres): every sample must keep `min_clearance` metres from every geom.
 
 Units: metres. Points are world (x, y, z) with z up.
 """
@@ -78,7 +78,7 @@ def sample_polyline(path: np.ndarray, step: float) -> np.ndarray:
     """(S, 3) points along a polyline (P, 3), at most `step` metres apart, including every vertex."""
     path = np.asarray(path, float)
     out = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=True):
         n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
         out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
     return np.concatenate(out)
@@ -206,7 +206,7 @@ def _rasterise(top: np.ndarray, origin: np.ndarray, cell: float, clearance: floa
             d = np.maximum(np.hypot(dx, dy) - s[g, 0], 0)
         else:  # tilted: conservative axis-aligned footprint
             d = np.hypot(np.maximum(np.abs(dx) - ext[g, 0], 0), np.maximum(np.abs(dy) - ext[g, 1], 0))
-        win = top[j0:j1 + 1, i0:i1 + 1]
+        win = top[j0 : j1 + 1, i0 : i1 + 1]
         np.maximum(win, np.where(d <= inflate, tops[g], 0.0), out=win)
 
 
@@ -220,7 +220,7 @@ def free_mask(grid: HeightGrid, cruise_alt: float, vertical_margin: float) -> np
 
 
 def grid_graph(free: np.ndarray, cell: float) -> csr_matrix:
-    """Sparse 8-connected graph of free cells (diagonal steps need both side cells free), weights in metres."""
+    """Sparse 8-connected graph of free cells (diagonals need both side cells free), weights in metres."""
     ny, nx = free.shape
     idx = np.arange(ny * nx).reshape(ny, nx)
     rows, cols, wts = [], [], []
@@ -233,7 +233,9 @@ def grid_graph(free: np.ndarray, cell: float) -> csr_matrix:
         rows.append(idx[a][ok])
         cols.append(idx[b][ok])
         wts.append(np.full(int(ok.sum()), cell * math.hypot(dy, dx)))
-    return csr_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(ny * nx, ny * nx))
+    return csr_matrix(
+        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(ny * nx, ny * nx)
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -260,18 +262,29 @@ class DistanceField:
         return np.stack([out // nx, out % nx], -1)
 
 
-def distance_field(grid: HeightGrid, goal_xy, cruise_alt: float, vertical_margin: float = 2.0,
-                   limit: float = np.inf, graph: csr_matrix | None = None) -> DistanceField:
+def distance_field(
+    grid: HeightGrid,
+    goal_xy,
+    cruise_alt: float,
+    vertical_margin: float = 2.0,
+    limit: float = np.inf,
+    graph: csr_matrix | None = None,
+) -> DistanceField:
     """Dijkstra from the goal over the cells free at `cruise_alt`, up to `limit` metres of path."""
     free = free_mask(grid, cruise_alt, vertical_margin)
     rc = grid.to_cell(goal_xy)
     ny, nx = free.shape
     if not (0 <= rc[0] < ny and 0 <= rc[1] < nx) or not free[rc[0], rc[1]]:
-        raise NoPathError(f"goal {np.round(goal_xy, 2).tolist()} is not in free space at altitude {cruise_alt} m")
+        raise NoPathError(
+            f"goal {np.round(goal_xy, 2).tolist()} is not in free space at altitude {cruise_alt} m"
+        )
     graph = grid_graph(free, grid.cell) if graph is None else graph
-    dist, pred = dijkstra(graph, directed=False, indices=int(rc[0] * nx + rc[1]), return_predecessors=True,
-                          limit=limit)
-    return DistanceField(grid=grid, free=free, goal=(int(rc[0]), int(rc[1])), dist=dist.reshape(ny, nx), pred=pred)
+    dist, pred = dijkstra(
+        graph, directed=False, indices=int(rc[0] * nx + rc[1]), return_predecessors=True, limit=limit
+    )
+    return DistanceField(
+        grid=grid, free=free, goal=(int(rc[0]), int(rc[1])), dist=dist.reshape(ny, nx), pred=pred
+    )
 
 
 def _visible(free: np.ndarray, grid: HeightGrid, a: np.ndarray, bs: np.ndarray) -> np.ndarray:
@@ -288,11 +301,11 @@ def _visible(free: np.ndarray, grid: HeightGrid, a: np.ndarray, bs: np.ndarray) 
 
 
 def shortcut(free: np.ndarray, grid: HeightGrid, xy: np.ndarray) -> np.ndarray:
-    """Line-of-sight smoothing of a 2-D polyline (K, 2): from each kept point jump to the farthest visible one."""
+    """Line-of-sight smoothing of a 2-D polyline (K, 2): from each kept point jump to the farthest visible."""
     keep = [0]
     i = 0
     while i < len(xy) - 1:
-        vis = _visible(free, grid, xy[i], xy[i + 1:])
+        vis = _visible(free, grid, xy[i], xy[i + 1 :])
         j = i + 1 + (int(np.flatnonzero(vis).max()) if vis.any() else 0)
         keep.append(j)
         i = j
@@ -322,9 +335,17 @@ def path_from_field(field: DistanceField, start, end, cruise_alt: float) -> np.n
     return path[keep]
 
 
-def plan_reference_path(scene: sc.Scene, start, end, *, extra_geoms: sc.Geoms | None = None,
-                        cruise_alt: float | None = None, cruise_levels=(6.0, 10.0, 15.0, 20.0, 30.0, 45.0),
-                        config: PlannerConfig = PlannerConfig(), grid: HeightGrid | None = None) -> np.ndarray:
+def plan_reference_path(
+    scene: sc.Scene,
+    start,
+    end,
+    *,
+    extra_geoms: sc.Geoms | None = None,
+    cruise_alt: float | None = None,
+    cruise_levels=(6.0, 10.0, 15.0, 20.0, 30.0, 45.0),
+    config: PlannerConfig = PlannerConfig(),
+    grid: HeightGrid | None = None,
+) -> np.ndarray:
     """A collision-free reference path (P, 3) from `start` (3,) to `end` (3,) through `scene`.
 
     The path climbs vertically from `start` to a cruise altitude, flies the shortest smoothed horizontal path
@@ -342,8 +363,10 @@ def plan_reference_path(scene: sc.Scene, start, end, *, extra_geoms: sc.Geoms | 
     levels = [cruise_alt] if cruise_alt is not None else [h for h in cruise_levels if h >= low] or [low]
     for name, p in (("start", start), ("end", end)):
         if grid.top_at(p[:2]) > p[2] - config.vertical_margin:
-            raise NoPathError(f"{name} {np.round(p, 2).tolist()} is not in free space: an obstacle within "
-                              f"{config.clearance} m of it reaches {float(grid.top_at(p[:2])):.1f} m")
+            raise NoPathError(
+                f"{name} {np.round(p, 2).tolist()} is not in free space: an obstacle within "
+                f"{config.clearance} m of it reaches {float(grid.top_at(p[:2])):.1f} m"
+            )
     reasons = []
     for h in levels:
         try:
@@ -356,5 +379,7 @@ def plan_reference_path(scene: sc.Scene, start, end, *, extra_geoms: sc.Geoms | 
         if clear >= config.min_clearance:
             return path
         reasons.append(f"at {h} m: path clearance {clear:.2f} m < {config.min_clearance} m")
-    raise NoPathError("no reference path from " f"{np.round(start, 2).tolist()} to {np.round(end, 2).tolist()}: "
-                      + "; ".join(reasons))
+    raise NoPathError(
+        "no reference path from "
+        f"{np.round(start, 2).tolist()} to {np.round(end, 2).tolist()}: " + "; ".join(reasons)
+    )

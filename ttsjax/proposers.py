@@ -63,10 +63,15 @@ class SurrogateParams:
 
     Perception: the target is recognised when it is within `visibility_range` and its centre is visible in a
     depth view (in the image and not occluded: observed depth >= distance - 1 m). Then the model aims at the
-    target seen with bearing noise `bearing_noise` and relative range noise `range_noise`; with probability
+    target seen with bearing noise `bearing_noise` and relative range noise `range_noise`, stopping
+    `approach_margin` short of it; with probability
     `p_confuse` it aims at a visible look-alike distractor instead. When it does not see the target it flies by
     the instruction's initial bearing (noise `blind_bearing_noise`), or with probability `p_follow_hint` by the
     assistant's stage hint (left / right = turn 90 degrees, cruise = ahead, take off / landing = up / down).
+    Obstacle awareness: with probability `p_obstacle_aware` the model looks where it is going: of the
+    directions at yaw offsets 0, +-25, +-50, +-75 degrees from the intended one, it takes the nearest whose
+    observed free distance (the depth image along that direction) is at least `clear_margin` + 1 m, and keeps
+    the step `clear_margin` short of the surface; otherwise it flies the intended direction regardless.
     Step length ~ LogNormal(log(step_median), step_sigma), capped at `step_max` and at the perceived distance.
     Downward bias: each proposal drops by ~ N(down_bias, down_bias/2) metres, times `notice_factor` when the
     safety notice is in the first prompt (the failure the paper reports; the notice reduces it).
@@ -86,6 +91,9 @@ class SurrogateParams:
     p_confuse: jax.Array = 0.3
     blind_bearing_noise: jax.Array = 0.6
     p_follow_hint: jax.Array = 0.5
+    p_obstacle_aware: jax.Array = 0.7
+    clear_margin: jax.Array = 3.0
+    approach_margin: jax.Array = 3.0
     step_median: jax.Array = 8.0
     step_sigma: jax.Array = 0.4
     step_max: jax.Array = 15.0
@@ -168,7 +176,11 @@ class SurrogateVLM:
         use_hint = (obs.hint != HINT_NONE) & (jax.random.uniform(k_hint) < params.p_follow_hint)
         blind_dir = jnp.where(use_hint, _hint_direction(obs), blind_dir)
         direction = jnp.where(sees, seen_dir, blind_dir)
-        reach = jnp.where(sees, seen_dist, jnp.inf)
+        reach = jnp.where(sees, jnp.maximum(seen_dist - params.approach_margin, 0.0), jnp.inf)
+        aware = jax.random.uniform(jax.random.fold_in(key, 7)) < params.p_obstacle_aware
+        free_dir, free = _free_direction(obs, direction, params.clear_margin + 1.0)
+        direction = jnp.where(aware, free_dir, direction)
+        reach = jnp.where(aware, jnp.minimum(reach, jnp.maximum(free - params.clear_margin, 0.0)), reach)
         return direction, reach
 
     def _step(self, key, direction, reach, params, down):
@@ -198,6 +210,28 @@ class SurrogateVLM:
         out = jnp.where(u < params.p_correct, corrected,
                         jnp.where(u < params.p_correct + params.p_avoid, avoided, anchored))
         return out, _tokens(obs, params, refine=True)
+
+
+_AVOID_OFFSETS = jnp.deg2rad(jnp.array([0.0, 25.0, -25.0, 50.0, -50.0, 75.0, -75.0]))
+
+
+def free_distance(obs: Observation, directions):
+    """Observed free distance (m) along unit world directions (..., 3): the depth of the pixel each falls in,
+    in the first view that sees it; `max_depth` (100 m) where no view does (e.g. straight up)."""
+    k, h, w = obs.depth.shape
+    row, col, seen, _ = project_points(obs.position + directions, obs.cam_pos, obs.cam_mat, obs.fovy, h, w)
+    observed = clean_depth(obs.depth).reshape(k, h * w)[jnp.arange(k), row * w + col]
+    return jnp.min(jnp.where(seen, observed, 100.0), axis=-1)
+
+
+def _free_direction(obs: Observation, direction, needed):
+    """The direction nearest to `direction` (yaw offsets `_AVOID_OFFSETS`, in order) with at least `needed`
+    metres free; `direction` itself when none has."""
+    dirs = jax.vmap(lambda a: _rotz(direction, a))(_AVOID_OFFSETS)               # (7, 3)
+    free = free_distance(obs, dirs)
+    ok = free >= needed
+    pick = jnp.where(jnp.any(ok), jnp.argmax(ok), 0)
+    return dirs[pick], free[pick]
 
 
 def _shorten_to_clearance(obs: Observation, candidate, margin, samples: int = 16):

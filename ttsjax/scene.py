@@ -292,9 +292,9 @@ def geoms_to_mjcf_xml(geoms: Geoms, prefix: str = "g") -> str:
     for i in range(len(geoms)):
         t = GEOM_NAMES[int(geoms.type[i])]
         n = {"sphere": 1, "capsule": 2, "cylinder": 2, "box": 3}[t]
-        size = " ".join(f"{v:.6g}" for v in geoms.size[i][:n])
-        pos = " ".join(f"{v:.6g}" for v in geoms.pos[i])
-        quat = " ".join(f"{v:.6g}" for v in geoms.quat[i])
+        size = " ".join(f"{v:.9g}" for v in geoms.size[i][:n])
+        pos = " ".join(f"{v:.9g}" for v in geoms.pos[i])
+        quat = " ".join(f"{v:.9g}" for v in geoms.quat[i])
         rgba = " ".join(f"{v:.4g}" for v in geoms.rgba[i])
         cat = CATEGORIES[int(geoms.category[i])]
         lines.append(f'    <geom name="{prefix}{i}_{cat}" type="{t}" size="{size}" pos="{pos}" quat="{quat}" '

@@ -1,0 +1,252 @@
+"""`ttsjax` command line: `ttsjax run` (the evaluator) and `ttsjax scene ...` (look at the world).
+
+`ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
+surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+CI_SPLITS = ("ci_ts", "ci_uo", "ci_um")
+SPLIT_ALIASES = {"ci": CI_SPLITS, "all": ("ts", "uo", "um")}
+
+
+class CliError(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def _setup_jax():
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+
+    cache = os.environ.get("TTSJAX_JAX_CACHE", str(Path.home() / ".cache" / "ttsjax" / "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _floats(text: str, n: int, name: str):
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated numbers, got {text!r}") from None
+    if len(vals) != n:
+        raise argparse.ArgumentTypeError(f"{name} must be {n} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def add_run_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--split", default="ci", help="split name(s), comma-separated: ts, uo, um, ci_ts, ..., "
+                   "or 'ci' (= ci_ts,ci_uo,ci_um) or 'all' (= ts,uo,um)")
+    p.add_argument("--episodes", type=_positive_int, default=None, help="first N episodes of each split")
+    p.add_argument("--proposer", default="surrogate", help="surrogate, random, fixed, straight")
+    p.add_argument("--par", type=_positive_int, default=3, help="parallel candidates N")
+    p.add_argument("--ser", type=_positive_int, default=2, help="serial refinement rounds M (1 = none)")
+    p.add_argument("--safety", default="paper", help="paper, corridor, geometric")
+    p.add_argument("--goal-mode", default="oracle", help="oracle, bearing, estimate")
+    p.add_argument("--weights", type=lambda s: _floats(s, 3, "--weights"), default=[0.5, 0.3, 0.2],
+                   help="w_obs,w_tar,w_prog")
+    p.add_argument("--alpha", type=float, default=10.0, help="progress scale alpha, metres")
+    p.add_argument("--roi", type=float, default=0.5, help="central fraction of each depth view for d_safe")
+    p.add_argument("--assistant", default="L1", help="L1, L2, L3, none")
+    p.add_argument("--no-safety-notice", action="store_true", help="omit the safety notice from the first prompt")
+    p.add_argument("--reflection", default="helps", choices=["helps", "neutral"],
+                   help="surrogate refinement regime")
+    p.add_argument("--depth-backend", default="jax", help="jax or mujoco")
+    p.add_argument("--resolution", type=_positive_int, default=16, help="depth view size (square)")
+    p.add_argument("--engine", default="mjx", help="flight physics: mjx (default) or rigid")
+    p.add_argument("--max-decisions", type=_positive_int, default=200)
+    p.add_argument("--max-speed", type=float, default=2.0, help="flight speed cap, m/s")
+    p.add_argument("--decision-time", type=float, default=5.0, help="seconds flown per decision")
+    p.add_argument("--false-stop-prob", type=float, default=0.0,
+                   help="probability that a visible look-alike distractor triggers a stop")
+    p.add_argument("--batch-size", type=_positive_int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="results folder (default results/runs/<time>)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)
+    return p
+
+
+def _resolve_splits(text: str) -> list[str]:
+    from ttsjax import episodes as E
+
+    names: list[str] = []
+    for part in [s.strip() for s in text.split(",") if s.strip()]:
+        names += list(SPLIT_ALIASES.get(part, (part,)))
+    for n in names:
+        if n not in E.SPLITS:
+            raise CliError(f"unknown split {n!r}; valid: {', '.join(list(E.SPLITS) + list(SPLIT_ALIASES))}")
+    if not names:
+        raise CliError("--split is empty")
+    return names
+
+
+class Progress:
+    """A one-line progress bar on stderr: episodes finished, decision index of the running batch."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled, self.t0 = total, enabled and total > 0, time.perf_counter()
+
+    def __call__(self, done: int, decision, active):
+        if not self.enabled:
+            return
+        frac = done / self.total
+        bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+        extra = f" decision {decision:3d}, {active} flying" if decision is not None else ""
+        sys.stderr.write(f"\r[{bar}] {done}/{self.total} episodes{extra}  {time.perf_counter() - self.t0:6.1f}s ")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def format_table(metrics: dict, splits, label: str) -> str:
+    """The paper's layout: one row, NE / SR / OSR / SPL per split."""
+    head = f"| {'method':<28} |" + "".join(f" {s.upper():>7} NE | {'SR':>5} | {'OSR':>5} | {'SPL':>5} |"
+                                            for s in splits)
+    rule = "|" + "-" * 30 + "|" + "------------|-------|-------|-------|" * len(splits)
+    cells = []
+    for s in splits:
+        m = metrics.get(s.upper()) or metrics.get(s) or {}
+        f = lambda k: "  n/a" if m.get(k) is None else f"{m[k]:5.1f}"  # noqa: E731
+        cells.append(f" {f('NE'):>10} | {f('SR')} | {f('OSR')} | {f('SPL')} |")
+    return "\n".join([head, rule, f"| {label:<28} |" + "".join(cells)])
+
+
+def cmd_run(args) -> int:
+    _setup_jax()
+    from ttsjax import episodes as E
+    from ttsjax import evaluate as EV
+    from ttsjax import proposers as P
+
+    splits = _resolve_splits(args.split)
+    eps = []
+    for s in splits:
+        chosen = E.load_split(s)
+        eps += chosen[: args.episodes] if args.episodes else chosen
+    if args.par < 1 or args.ser < 1:
+        raise CliError("--par and --ser must be >= 1")
+    try:
+        config = EV.EvalConfig(
+            proposer=args.proposer, p_max=args.par, s_max=args.ser, safety=args.safety, goal_mode=args.goal_mode,
+            assistant=args.assistant, safety_notice=not args.no_safety_notice, depth_backend=args.depth_backend,
+            resolution=args.resolution, engine=args.engine, decision_time=args.decision_time,
+            max_decisions=args.max_decisions, batch_size=min(args.batch_size, len(eps)))
+    except (ValueError, KeyError) as e:
+        raise CliError(str(e)) from None
+    if not (0 < args.roi <= 1):
+        raise CliError(f"--roi must be in (0, 1], got {args.roi}")
+    if args.alpha <= 0 or args.max_speed <= 0 or args.decision_time <= 0:
+        raise CliError("--alpha, --max-speed and --decision-time must be positive")
+    if not (0 <= args.false_stop_prob <= 1):
+        raise CliError("--false-stop-prob must be in [0, 1]")
+
+    import jax.numpy as jnp
+
+    ev = EV.Evaluator(config)
+    params = ev.default_params(args.par, args.ser)
+    prop = params.proposer
+    if args.proposer == "surrogate" and args.reflection == "neutral":
+        prop = prop.replace(**P.REFLECTION_NEUTRAL)
+    params = params.replace(
+        proposer=prop, max_speed=jnp.float32(args.max_speed), false_stop_prob=jnp.float32(args.false_stop_prob),
+        score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
+                                   roi=jnp.float32(args.roi)))
+    out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    run_config = {
+        "command": "ttsjax run", "splits": splits, "episodes_per_split": args.episodes,
+        "episode_ids_hash": _ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
+        "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
+        "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
+        "eval": dataclasses.asdict(config), "proposer_params": _params_dict(prop),
+        "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
+    }
+    progress = Progress(len(eps), not args.quiet)
+    from ttsjax.results import ConfigMismatchError
+
+    try:
+        records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
+                                               resume=args.resume, overwrite=args.overwrite, seed=args.seed,
+                                               progress=progress, evaluator=ev)
+    except (ConfigMismatchError, FileExistsError) as e:
+        progress.close()
+        raise CliError(str(e)) from None
+    except KeyboardInterrupt:
+        progress.close()
+        print(f"\ninterrupted: finished batches are kept in {out}; continue with --resume", file=sys.stderr)
+        return 130
+    progress.close()
+    label = f"{args.proposer} (Par {args.par}, Ser {args.ser})"
+    print(format_table(metrics, splits, label))
+    print(f"\n{timing['episodes']} episodes in {timing['wall_s']:.1f} s "
+          f"(first batch incl. compile {timing['first_batch_s']:.1f} s); results in {out}/")
+    return 0
+
+
+def _ids_hash(ids) -> str:
+    import hashlib
+
+    return hashlib.sha1("\n".join(ids).encode()).hexdigest()[:16]
+
+
+def _params_dict(params) -> dict | None:
+    if params is None:
+        return None
+    return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ttsjax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command")
+    add_run_parser(sub)
+    try:
+        from ttsjax import scene_cli
+    except ImportError:  # pragma: no cover - scene commands are optional while being developed
+        scene_cli = None
+    if scene_cli is not None and hasattr(scene_cli, "add_scene_commands"):
+        scene_cli.add_scene_commands(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:
+        argv = ["run"]
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except CliError as e:
+        print(f"ttsjax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
