@@ -21,8 +21,10 @@ Backends (`make_depth_fn(backend=...)`):
             2. each view is split into `tiles` x `tiles` tiles, and a chunk's geoms are tested against each
                tile's own frustum; each tile intersects only its survivors, `slots` at a time, in passes
                until all are done. More survivors than M or `slots` cost passes, never a result.
-            Float32: against mj_ray (float64) pixels agree to ~1e-4 m; rays grazing a curved surface or an
-            edge are ill-conditioned and can differ by a few mm (a handful of pixels per million).
+            Float32: against mj_ray (float64) pixels agree to ~1e-4 m. A ray grazing an edge or a curved
+            surface (chord through the geom shorter than ~1e-4 m) is ill-conditioned in float32 world
+            coordinates (the ulp at 150 m is 1.5e-5 m): it can be a hit in one and a miss in the other, so
+            its depth can differ by metres. Measured: ~5 such pixels per million at 1,000 geoms.
   "mujoco": `depth_fn(geom_id int32 (), pos (3,), yaw ()) -> (5, H, W)`: MuJoCo C `mj_multiRay` on the host,
             through one `jax.pure_callback` per batch (vmap_method="broadcast_all"), threaded over episodes.
             `geom_id` indexes models registered beforehand with `DepthHost.register(index, geoms)`, so the
