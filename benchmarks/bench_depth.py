@@ -62,11 +62,16 @@ def bench_depth(name, geoms, extent, b, res, chunk, tiles, slots, repeats, with_
     jpos, jyaw = jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32)
     rays = b * 5 * res * res
     row = {"scene": name, "G": g, "B": b, "resolution": res, "rays": rays}
-    fn = jax.jit(jax.vmap(D.make_depth_fn("jax", res, chunk=chunk, tiles=tiles, slots=slots)))
+    depth_fn = D.make_depth_fn("jax", res, chunk=chunk, tiles=tiles, slots=slots)
+    fn = jax.jit(D.map_episodes(depth_fn, batch_size=1))
     t = time.perf_counter()
     culled = jax.block_until_ready(fn(dg, jpos, jyaw))
     row["jax_culled_compile_s"] = time.perf_counter() - t
     row["jax_culled_s"] = _time(lambda: fn(dg, jpos, jyaw), repeats)
+    fv = jax.jit(jax.vmap(depth_fn))
+    culled_vmap = jax.block_until_ready(fv(dg, jpos, jyaw))
+    row["jax_culled_vmap_s"] = _time(lambda: fv(dg, jpos, jyaw), repeats)
+    row["map_vs_vmap_max_abs"] = float(np.abs(np.asarray(culled) - np.asarray(culled_vmap)).max())
     if with_unculled:
         fu = jax.jit(jax.vmap(D.make_depth_fn("jax", res, cull=False)))
         full = jax.block_until_ready(fu(dg, jpos, jyaw))
@@ -120,7 +125,8 @@ def main():
     args = ap.parse_args()
     repeats = 1 if args.quick else 2
     rows = []
-    print(f"{'scene':<14}{'G':>5}{'B':>5} | Mrays/s: {'jax cull':>9}{'jax full':>9}{'C 1t':>8}{'C 2t':>8}"
+    print(f"{'scene':<14}{'G':>5}{'B':>5} | Mrays/s: {'jax map':>8}{'jax vmap':>9}{'jax full':>9}{'C 1t':>7}"
+          f"{'C 2t':>7}"
           f" | {'s/decision':>10} {'max|jax-C|':>10}")
     for name, geoms, extent in scenes(args.quick):
         for b in args.batches:
@@ -128,8 +134,9 @@ def main():
                               with_unculled=(b == min(args.batches)))
             rows.append(row)
             full = row.get("jax_unculled_Mrays_per_s", float("nan"))
-            print(f"{name:<14}{row['G']:>5}{b:>5} | {row['jax_culled_Mrays_per_s']:>9.2f}{full:>9.2f}"
-                  f"{row['mj_multiRay_1t_Mrays_per_s']:>8.2f}{row['mj_multiRay_2t_Mrays_per_s']:>8.2f}"
+            print(f"{name:<14}{row['G']:>5}{b:>5} |          {row['jax_culled_Mrays_per_s']:>8.2f}"
+                  f"{row['jax_culled_vmap_Mrays_per_s']:>9.2f}{full:>9.2f}"
+                  f"{row['mj_multiRay_1t_Mrays_per_s']:>7.2f}{row['mj_multiRay_2t_Mrays_per_s']:>7.2f}"
                   f" | {row['jax_culled_s']:>10.3f} {row['jax_vs_mujoco_max_abs']:>10.1e}", flush=True)
     coll = bench_collision(256 if args.quick else 1024, 200, 1000, 32, repeats)
     print(f"first_collision B={coll['B']} T={coll['T']} G={coll['G']}: culled {coll['culled_s']:.3f} s, "

@@ -281,6 +281,18 @@ def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: fl
     return depth.reshape(5, resolution, resolution)
 
 
+def map_episodes(depth_fn: Callable, batch_size: int = 1) -> Callable:
+    """Batch a "jax" single-episode depth function over a leading episode axis with `lax.map`, `batch_size`
+    episodes vmapped at a time: `(geoms (B, G, ...), pos (B, 3), yaw (B,)) -> (B, 5, H, W)`.
+
+    Why not plain `vmap`: under vmap the culling loops run for the batch's largest trip count (the episode
+    with the most nearby geoms), so most episodes idle through masked passes; under `lax.map` each episode
+    runs its own count. Measured on 2 CPU cores: batch_size=1 about 2x faster than vmap over 256 episodes."""
+    def batched(geoms, pos, yaw):
+        return jax.lax.map(lambda x: depth_fn(*x), (geoms, pos, yaw), batch_size=batch_size)
+    return batched
+
+
 # ---------------------------------------------------------------- MuJoCo C host backend
 
 def build_host_model(geoms: scene_lib.Geoms) -> tuple[mujoco.MjModel, mujoco.MjData]:

@@ -10,7 +10,9 @@ A host proposer (a VLM server) replaces `decide` with one host call per round fo
 When an episode ends (exactly, in this order of precedence, evaluated after each decision's flight):
   "collision"     the UAV's sphere touched an obstacle or the ground at any physics step (it is left at the
                   first such step; a collision is always a failure);
-  "success_stop"  the detector saw the target (front/down view, clear line of sight, < 18 m) and it is
+  "success_stop"  the detector saw the target (front/down view, clear line of sight, < 18 m; a visible target
+                  is recognised with probability `detect_prob` per decision, 0.6 by default: the baseline's
+                  detector is a learned model that misses) and it is
                   within 20 m of the UAV, and no far stop happened before. A detection of the target farther
                   than 20 m away cannot happen with the default 18 m detector range; a false stop on a
                   look-alike distractor (probability `false_stop_prob` per decision it is seen) farther than
@@ -95,6 +97,7 @@ class EvalParams:
     gains: ControllerGains
     max_speed: jax.Array = 2.0
     false_stop_prob: jax.Array = 0.0
+    detect_prob: jax.Array = 0.6
 
 
 @struct.dataclass
@@ -206,7 +209,8 @@ class Evaluator:
                              f"1..s_max={self.config.s_max}")
         prop = self.proposer.default_params() if self.proposer.jax_native else None
         return EvalParams(par=jnp.int32(par), ser=jnp.int32(ser), score=pipeline.ScoreParams(), proposer=prop,
-                          gains=ControllerGains(), max_speed=jnp.float32(2.0), false_stop_prob=jnp.float32(0.0))
+                          gains=ControllerGains(), max_speed=jnp.float32(2.0), false_stop_prob=jnp.float32(0.0),
+                          detect_prob=jnp.float32(0.6))
 
     # ---- the pure single-episode pieces -----------------------------------------------------------------
     def _observe_one(self, ep: EpisodeArrays, state: LoopState) -> proposers.Observation:
@@ -247,8 +251,10 @@ class Evaluator:
         target_seen, distractor_seen = detector.detect(
             ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
             jnp.float32(90.0), cfg.resolution, cfg.stop_range)
-        false_stop = distractor_seen & (jax.random.uniform(key) < params.false_stop_prob)
-        stop = ~collided & (target_seen | false_stop)
+        k_detect, k_false = jax.random.split(key)
+        detected = target_seen & (jax.random.uniform(k_detect) < params.detect_prob)
+        false_stop = distractor_seen & (jax.random.uniform(k_false) < params.false_stop_prob)
+        stop = ~collided & (detected | false_stop)
         near = jnp.linalg.norm(end_pos - ep.target) <= M.SUCCESS_RADIUS
         first_stop = stop & (state.stop_index < 0)
         stop_index = jnp.where(first_stop, state.step, state.stop_index)

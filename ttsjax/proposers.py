@@ -90,14 +90,14 @@ class SurrogateParams:
     range_noise: jax.Array = 0.15
     p_confuse: jax.Array = 0.3
     blind_bearing_noise: jax.Array = 0.6
-    p_follow_hint: jax.Array = 0.5
-    p_obstacle_aware: jax.Array = 0.7
+    p_follow_hint: jax.Array = 0.2
+    p_obstacle_aware: jax.Array = 0.85
     clear_margin: jax.Array = 3.0
     approach_margin: jax.Array = 3.0
     step_median: jax.Array = 8.0
     step_sigma: jax.Array = 0.4
     step_max: jax.Array = 15.0
-    down_bias: jax.Array = 1.5
+    down_bias: jax.Array = 0.8
     notice_factor: jax.Array = 0.3
     p_correct: jax.Array = 0.4
     p_avoid: jax.Array = 0.5
