@@ -99,8 +99,12 @@ def test_culling_changes_no_pixel(scene):
     full = jax.jit(jax.vmap(D.make_depth_fn("jax", 16, cull=False)))(dg, pos, yaw)
     assert np.abs(np.asarray(culled) - np.asarray(full)).max() <= 1e-6
     assert np.abs(np.asarray(view_only) - np.asarray(full)).max() <= 1e-6
+    # lax.map (no vmap) compiles a different program: culled vs unculled again bitwise-close, and within
+    # float32 rounding (a few ulp at 100 m) of the vmapped result
     mapped = jax.jit(D.map_episodes(D.make_depth_fn("jax", 16, chunk=4, slots=2), batch_size=1))(dg, pos, yaw)
-    assert np.abs(np.asarray(mapped) - np.asarray(full)).max() <= 1e-6
+    mapped_full = jax.jit(D.map_episodes(D.make_depth_fn("jax", 16, cull=False)))(dg, pos, yaw)
+    assert np.abs(np.asarray(mapped) - np.asarray(mapped_full)).max() <= 1e-6
+    assert np.abs(np.asarray(mapped) - np.asarray(full)).max() <= 1e-4
     assert 0.05 < float((culled < 100).mean()) < 0.95
 
 

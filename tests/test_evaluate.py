@@ -1,0 +1,139 @@
+"""The closed loop on real CI episodes: metrics recomputed independently from disk, absorbing terminal
+states, interruption and resume, and the CLI."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from ttsjax import cli, episodes
+from ttsjax import evaluate as EV
+from ttsjax import results as R
+
+CONFIG = EV.EvalConfig(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12,
+                       batch_size=4, decision_time=3.0)
+
+
+@pytest.fixture(scope="module")
+def evaluator():
+    return EV.Evaluator(CONFIG)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, evaluator):
+    out = tmp_path_factory.mktemp("run")
+    eps = episodes.load_split("ci_ts")
+    recs, metrics, _ = EV.evaluate(eps, CONFIG, out_dir=out, evaluator=evaluator)
+    return eps, recs, metrics, out
+
+
+def reference_metrics(table):
+    """SR, OSR, NE, SPL from the stored rows, written plainly (the baseline's definitions)."""
+    sr, osr, ne, spl = [], [], [], []
+    for row in table.to_pylist():
+        target = np.array(row["target"])
+        path = np.array(row["path"])
+        wps = np.array(row["waypoints"]).reshape(-1, 3)
+        success = row["stop_index"] >= 0 and np.linalg.norm(np.array(row["stop_position"]) - target) <= 20.0 \
+            and not row["collision"]
+        sr.append(success)
+        osr.append(success or any(np.linalg.norm(w - target) <= 20.0 for w in wps))
+        ne.append(np.linalg.norm(path[-1] - np.array(row["reference_path"])[-1]))
+        flown = sum(np.linalg.norm(path[i + 1] - path[i]) for i in range(len(path) - 1))
+        L = row["reference_length"] - 20.0
+        spl.append(max(0.0, L / max(L, flown)) if success and L > 0 else 0.0)
+    return {"SR": 100 * np.mean(sr), "OSR": 100 * np.mean(osr), "NE": np.mean(ne), "SPL": 100 * np.mean(spl)}
+
+
+def test_metrics_on_disk_match_an_independent_recomputation(run):
+    eps, recs, metrics, out = run
+    table = pq.read_table(out / "episodes.parquet")
+    assert table.num_rows == len(eps) == 8
+    ref = reference_metrics(table)
+    stored = json.loads((out / "metrics.json").read_text())
+    for key in ("SR", "OSR", "NE", "SPL"):
+        assert stored["ci_ts"][key] == pytest.approx(ref[key], abs=1e-6)
+    for col in ("episode_id", "split", "success", "oracle_success", "collision", "termination", "ne", "spl",
+                "tokens", "target", "path", "waypoints", "reference_path"):
+        assert col in table.column_names
+    dec = pq.read_table(out / "decisions.parquet")
+    assert dec.num_rows == sum(r.decisions for r in recs)
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["eval"]["p_max"] == 2
+
+
+def test_terminal_states_are_absorbing_and_reasons_consistent(run):
+    eps, recs, _, _ = run
+    for e, r in zip(eps, recs):
+        assert r.termination in EV.TERMINATIONS
+        assert len(r.path) == r.decisions + 1 and len(r.waypoints) == r.decisions
+        np.testing.assert_allclose(r.path[0], e.start_pos, atol=1e-5)
+        if r.termination == "max_steps":
+            assert r.decisions == CONFIG.max_decisions
+        else:
+            assert r.decisions <= CONFIG.max_decisions
+        if r.termination == "success_stop":
+            assert np.linalg.norm(r.stop_position - r.target) <= 20.0 and not r.collision
+        assert r.collision == (r.termination == "collision")
+        assert r.tokens > 0
+
+
+def test_interrupted_run_keeps_finished_batches_and_resumes(tmp_path, evaluator, run):
+    _, full_recs, _, _ = run
+    eps = episodes.load_split("ci_ts")
+    calls = {"n": 0}
+
+    def interrupt_after_first_batch(done, decision, active):
+        if decision is None and done >= 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        EV.evaluate(eps, CONFIG, out_dir=tmp_path, evaluator=evaluator, progress=interrupt_after_first_batch)
+    eps_table, _, _ = R.read_run(tmp_path)
+    assert eps_table.num_rows == 4           # the finished batch survived the interrupt
+
+    def count(done, decision, active):
+        calls["n"] += decision is None
+
+    recs, metrics, timing = EV.evaluate(eps, CONFIG, out_dir=tmp_path, evaluator=evaluator, resume=True,
+                                        progress=count)
+    assert timing["episodes"] == 4 and calls["n"] == 1
+    table = pq.read_table(tmp_path / "episodes.parquet")
+    ids = table.column("episode_id").to_pylist()
+    assert sorted(ids) == sorted(e.episode_id for e in eps) and len(set(ids)) == 8
+    # Same batches, same per-episode keys: the resumed half equals the uninterrupted run.
+    by_id = {r.episode_id: r for r in full_recs}
+    for r in recs:
+        np.testing.assert_allclose(r.path, by_id[r.episode_id].path, atol=1e-4)
+    with pytest.raises(R.ConfigMismatchError, match="p_max"):
+        EV.evaluate(eps, EV.EvalConfig(**{**CONFIG.__dict__, "p_max": 3}), out_dir=tmp_path, resume=True)
+
+
+def test_straight_to_goal_in_the_loop_heads_for_the_target(evaluator):
+    ev = EV.Evaluator(EV.EvalConfig(**{**CONFIG.__dict__, "proposer": "straight", "p_max": 1, "s_max": 1}))
+    eps = episodes.load_split("ci_ts")[:4]
+    recs, _ = ev.run_batch(eps, ev.default_params())
+    for r in recs:
+        d = np.linalg.norm(r.path - r.target, axis=-1)
+        assert d[-1] < d[0] or r.collision
+
+
+def test_cli_errors_are_clear(capsys):
+    assert cli.main(["run", "--split", "nope"]) == 2
+    assert "unknown split 'nope'" in capsys.readouterr().err
+    assert cli.main(["run", "--safety", "sideways", "--episodes", "1"]) == 2
+    assert "sideways" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["run", "--weights", "1,2"])
+
+
+def test_cli_run_writes_a_results_folder(tmp_path, capsys):
+    out = tmp_path / "r"
+    rc = cli.main(["run", "--split", "ci_uo", "--episodes", "2", "--par", "2", "--ser", "1", "--engine", "rigid",
+                   "--resolution", "8", "--max-decisions", "6", "--quiet", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "CI_UO NE" in printed and "surrogate (Par 2, Ser 1)" in printed
+    assert json.loads((out / "metrics.json").read_text())["ci_uo"]["n"] == 2
+    assert cli.main(["run", "--split", "ci_uo", "--episodes", "2", "--out", str(out), "--quiet"]) == 2
