@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import os
 import sys
 import time
@@ -124,6 +123,10 @@ class Progress:
             sys.stderr.write("\n")
 
 
+def _cell(m: dict, key: str) -> str:
+    return "  n/a" if m.get(key) is None else f"{m[key]:5.1f}"
+
+
 def format_table(metrics: dict, splits, label: str) -> str:
     """The paper's layout: one row, NE / SR / OSR / SPL per split."""
     head = f"| {'method':<28} |" + "".join(f" {s.upper():>7} NE | {'SR':>5} | {'OSR':>5} | {'SPL':>5} |"
@@ -132,8 +135,7 @@ def format_table(metrics: dict, splits, label: str) -> str:
     cells = []
     for s in splits:
         m = metrics.get(s.upper()) or metrics.get(s) or {}
-        f = lambda k: "  n/a" if m.get(k) is None else f"{m[k]:5.1f}"  # noqa: E731
-        cells.append(f" {f('NE'):>10} | {f('SR')} | {f('OSR')} | {f('SPL')} |")
+        cells.append(f" {_cell(m, 'NE'):>10} | {_cell(m, 'SR')} | {_cell(m, 'OSR')} | {_cell(m, 'SPL')} |")
     return "\n".join([head, rule, f"| {label:<28} |" + "".join(cells)])
 
 

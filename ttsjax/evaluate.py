@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ttsjax import assistant, collision, depth as depth_lib, detector, flight, maps, objects, pipeline, proposers
+from ttsjax import assistant, collision, detector, flight, maps, objects, pipeline, proposers
+from ttsjax import depth as depth_lib
 from ttsjax import metrics as M
 from ttsjax import results as R
 from ttsjax.episodes import Episode, episode_bearing
@@ -398,9 +399,9 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
         batch = todo[start:start + config.batch_size]
         tb = time.perf_counter()
         offset = index[batch[0].episode_id]
+        n_done = len(all_records)
         records, table = ev.run_batch(batch, params, seed, offset,
-                                      on_decision=(lambda d, a: progress(len(all_records), d, a)) if progress
-                                      else None)
+                                      on_decision=(lambda d, a, n=n_done: progress(n, d, a)) if progress else None)
         if compile_s is None:
             compile_s = time.perf_counter() - tb
         all_records += records

@@ -317,12 +317,14 @@ def scene_to_mjcf(scene: Scene, extra: Geoms | None = None, uav_xml: str = "", g
   <option timestep="0.01" gravity="0 0 -9.81"/>
   <visual><global offwidth="1024" offheight="1024"/><map zfar="2000"/></visual>
   <asset>
-    <texture name="grid" type="2d" builtin="checker" width="512" height="512" rgb1="0.32 0.34 0.3" rgb2="0.3 0.32 0.28"/>
+    <texture name="grid" type="2d" builtin="checker" width="512" height="512"
+             rgb1="0.32 0.34 0.3" rgb2="0.3 0.32 0.28"/>
     <material name="ground" texture="grid" texrepeat="200 200"/>
   </asset>
   <worldbody>
     <light directional="true" pos="0 0 500" dir="0.3 0.2 -1" diffuse="0.8 0.8 0.8"/>
-    <geom name="ground" type="plane" size="{half:.6g} {half:.6g} 1" pos="{cx:.6g} {cy:.6g} 0" material="ground" group="0"/>
+    <geom name="ground" type="plane" size="{half:.6g} {half:.6g} 1" pos="{cx:.6g} {cy:.6g} 0" material="ground"
+          group="0"/>
 {body}
 {uav_xml}
   </worldbody>
