@@ -76,7 +76,8 @@ def bench_depth(name, geoms, extent, b, res, chunk, tiles, slots, repeats, with_
         fu = jax.jit(jax.vmap(D.make_depth_fn("jax", res, cull=False)))
         full = jax.block_until_ready(fu(dg, jpos, jyaw))
         row["jax_unculled_s"] = _time(lambda: fu(dg, jpos, jyaw), 1)
-        row["culled_vs_unculled_max_abs"] = float(np.abs(np.asarray(culled) - np.asarray(full)).max())
+        # same program shape (vmap) on both sides; lax.map vs vmap differ by float32 rounding alone
+        row["culled_vs_unculled_max_abs"] = float(np.abs(np.asarray(culled_vmap) - np.asarray(full)).max())
     for threads in (1, 2):
         host = D.DepthHost(res, threads=threads)
         for i in range(b):

@@ -101,9 +101,12 @@ def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 1
     k, h, w = depth.shape[-3:]
     if k * h * w == 0:
         return jnp.full(depth.shape[:-3], max_depth, depth.dtype)
-    depth = clean_depth(depth, max_depth)
-    mask = roi_mask(h, w, roi)[..., None, :, :]
-    return jnp.min(jnp.where(mask, depth, max_depth), axis=(-3, -2, -1))
+    # One pass: pixels outside the RoI are lifted to max_depth by a max (a select in the reduction is ~4x
+    # slower on XLA:CPU). NaN propagates through max and min, and a NaN pixel counts as 0 m, so a NaN
+    # minimum means 0; clipping after the minimum equals clipping every pixel (clip is monotone).
+    outside = jnp.where(roi_mask(h, w, roi), 0.0, max_depth).astype(depth.dtype)[..., None, :, :]
+    m = jnp.min(jnp.min(jnp.maximum(depth, outside), axis=-1), axis=(-2, -1))
+    return jnp.where(jnp.isnan(m), 0.0, jnp.clip(m, 0.0, max_depth))
 
 
 def project_points(points, cam_pos, cam_mat, fovy, height: int, width: int):
