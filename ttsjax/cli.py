@@ -205,7 +205,7 @@ def cmd_run(args) -> int:
     label = f"{args.proposer} (Par {args.par}, Ser {args.ser})"
     print(format_table(metrics, splits, label))
     print(f"\n{timing['episodes']} episodes in {timing['wall_s']:.1f} s "
-          f"(first batch incl. compile {timing['first_batch_s']:.1f} s); results in {out}/")
+          f"(first decision incl. compile {timing['first_decision_s']:.1f} s); results in {out}/")
     return 0
 
 

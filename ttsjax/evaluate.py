@@ -32,6 +32,7 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pyarrow as pa
 from flax import struct
 
 from ttsjax import assistant, collision, detector, flight, maps, objects, pipeline, proposers
@@ -288,13 +289,13 @@ class Evaluator:
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
 
-    def _host_step(self, eps, state, params, batch_episodes):
+    def _host_step(self, eps, state, params, slot_episodes):
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
         state = state.replace(key=keys[:, 0])
         obs = self._observe(eps, state)
         obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
-        obs_host["instruction"] = [e.instruction for e in batch_episodes]
-        obs_host["episode_id"] = [e.episode_id for e in batch_episodes]
+        obs_host["instruction"] = [e.instruction if e is not None else "" for e in slot_episodes]
+        obs_host["episode_id"] = [e.episode_id if e is not None else "" for e in slot_episodes]
         goal = eps.target if self.config.goal_mode != "bearing" else eps.bearing
         decision = pipeline.explore_refine_select_host(
             self.proposer, obs_host, obs, goal, params.score, int(params.par), int(params.ser), self.pipe,
@@ -303,76 +304,128 @@ class Evaluator:
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
 
-    # ---- batches -----------------------------------------------------------------------------------------
-    def init_state(self, eps: EpisodeArrays, seed: int, offset: int) -> LoopState:
-        b = eps.real.shape[0]
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(jnp.arange(b) + offset)
-        dist0 = jnp.linalg.norm(eps.start.qpos[:, :3] - eps.target, axis=-1)
-        return LoopState(uav=eps.start, step=jnp.zeros(b, jnp.int32), active=eps.real,
-                         termination=jnp.full(b, TERM_RUNNING, jnp.int32), stop_index=jnp.full(b, -1, jnp.int32),
-                         stop_position=jnp.full((b, 3), jnp.nan, jnp.float32), stopped_early=jnp.zeros(b, bool),
-                         collision=jnp.zeros(b, bool), tokens=jnp.zeros(b, jnp.int32),
-                         dist_history=jnp.broadcast_to(dist0[:, None], (b, self.config.no_progress_window)),
-                         key=keys)
+    # ---- streaming batches ---------------------------------------------------------------------------------
+    def _init_one(self, ep: EpisodeArrays, seed: int, index: int) -> LoopState:
+        """Initial loop state of one episode; its random stream depends only on (seed, episode index)."""
+        dist0 = jnp.linalg.norm(ep.start.qpos[:3] - ep.target)
+        return LoopState(uav=ep.start, step=jnp.int32(0), active=ep.real, termination=jnp.int32(TERM_RUNNING),
+                         stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
+                         stopped_early=jnp.bool_(False), collision=jnp.bool_(False), tokens=jnp.int32(0),
+                         dist_history=jnp.full(self.config.no_progress_window, dist0, jnp.float32),
+                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index))
 
-    def stack_episodes(self, episodes: Sequence[Episode]) -> EpisodeArrays:
+    def _pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
         cfg = self.config
         n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
-        pad = _bucket(n_geoms, cfg.geom_bucket)
-        pmax = _bucket(max(len(e.reference_path) for e in episodes), cfg.path_bucket)
-        cfg_p = dataclasses.replace(cfg, path_bucket=pmax)
-        items = [episode_arrays(e, i, cfg_p, pad) for i, e in enumerate(episodes)]
-        if self.depth_host is not None:
-            for i, e in enumerate(episodes):
-                self.depth_host.register(i, Geoms.concatenate([e.object_geoms(), maps.load_map(e.scene).geoms]))
-        fill = cfg.batch_size - len(items)
-        items += [items[0].replace(real=jnp.bool_(False))] * fill
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+        return _bucket(n_geoms, cfg.geom_bucket), _bucket(max(len(e.reference_path) for e in episodes),
+                                                          cfg.path_bucket)
 
-    def run_batch(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0, offset: int = 0,
-                  on_decision: Callable[[int, int], None] | None = None):
-        """Fly a batch (<= batch_size) of episodes to the end. Returns (EpisodeRecords, decisions pa.Table)."""
-        if len(episodes) > self.config.batch_size:
-            raise ValueError(f"{len(episodes)} episodes exceed batch_size={self.config.batch_size}")
-        eps = self.stack_episodes(episodes)
-        state = self.init_state(eps, seed, offset)
-        logs = []
-        for d in range(self.config.max_decisions):
+    def _slot_item(self, ep: Episode, slot: int, pads) -> EpisodeArrays:
+        if self.depth_host is not None:
+            self.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms]))
+        return episode_arrays(ep, slot, dataclasses.replace(self.config, path_bucket=pads[1]), pads[0])
+
+    def run(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0, indices: Sequence[int] | None = None,
+            on_decision: Callable[[int, int], None] | None = None, flush_every: int | None = None):
+        """Fly episodes through `batch_size` slots; a slot whose episode ends takes the next one (continuous
+        batching), so a long episode never holds a whole batch. Yields (EpisodeRecords, decisions table)
+        every `flush_every` (default batch_size) finished episodes and at the end. `indices` (default
+        0..n-1) seed each episode's random stream, so results do not depend on batching or resuming."""
+        episodes = list(episodes)
+        if not episodes:
+            return
+        indices = list(range(len(episodes))) if indices is None else list(indices)
+        b = self.config.batch_size
+        flush_every = flush_every or b
+        pads = self._pads(episodes)
+        queue = list(range(len(episodes)))[::-1]
+        slot_of: list[int | None] = [None] * b
+        items, states = [], []
+        for slot in range(b):
+            k = queue.pop() if queue else None
+            item = self._slot_item(episodes[k if k is not None else 0], slot, pads)
+            if k is None:
+                item = item.replace(real=jnp.bool_(False))
+            slot_of[slot] = k
+            items.append(item)
+            states.append(self._init_one(item, seed, indices[k] if k is not None else 0))
+        stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+        eps, state = stack(items), stack(states)
+        rows: dict[int, list] = {k: [] for k in range(len(episodes))}
+        finished: list[int] = []
+        final: dict[int, dict] = {}
+        decision = 0
+        while any(k is not None for k in slot_of):
             if self.proposer.jax_native:
                 state, log = self._step(eps, state, params)
             else:
-                state, log = self._host_step(eps, state, params, episodes)
-            logs.append(jax.device_get(log))
-            n_active = int(np.asarray(state.active).sum())
+                state, log = self._host_step(eps, state, params,
+                                             [episodes[k] if k is not None else None for k in slot_of])
+            log = jax.device_get(log)
+            decision += 1
+            done_now = ~np.asarray(state.active)
+            term = np.asarray(state.termination)
+            for slot, k in enumerate(slot_of):
+                if k is None:
+                    continue
+                if log.active[slot]:
+                    rows[k].append(jax.tree.map(lambda a, s=slot: a[s], log))
+                if done_now[slot] and term[slot] != TERM_RUNNING:
+                    final[k] = jax.tree.map(lambda a, s=slot: np.asarray(a[s]), jax.device_get(
+                        state.replace(uav=None, dist_history=None, key=None)))
+                    finished.append(k)
+                    nxt = queue.pop() if queue else None
+                    slot_of[slot] = nxt
+                    if nxt is not None:
+                        item = self._slot_item(episodes[nxt], slot, pads)
+                        eps = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), eps, item)
+                        state = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), state,
+                                             self._init_one(item, seed, indices[nxt]))
+                    else:
+                        eps = eps.replace(real=eps.real.at[slot].set(False))
             if on_decision is not None:
-                on_decision(d + 1, n_active)
-            if n_active == 0:
-                break
-        return self._records(episodes, jax.device_get(state), logs)
+                on_decision(decision, sum(k is not None for k in slot_of))
+            if len(finished) >= flush_every or (finished and not any(k is not None for k in slot_of)):
+                chunk, finished = finished, []
+                yield self._records([episodes[k] for k in chunk], [final.pop(k) for k in chunk],
+                                    [rows.pop(k) for k in chunk])
 
-    def _records(self, episodes, state, logs):
-        n = len(episodes)
-        active = np.stack([lg.active for lg in logs], 1)[:n]                     # (n, S)
-        end = np.stack([lg.end_position for lg in logs], 1)[:n]
-        wp = np.stack([lg.decision.waypoint for lg in logs], 1)[:n]
+    def run_batch(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0):
+        """All episodes at once (at most batch_size of them). Returns (EpisodeRecords, decisions table)."""
+        if len(episodes) > self.config.batch_size:
+            raise ValueError(f"{len(episodes)} episodes exceed batch_size={self.config.batch_size}")
+        records, tables = [], []
+        for recs, table in self.run(episodes, params, seed, flush_every=len(episodes)):
+            records += recs
+            tables.append(table)
+        order = {e.episode_id: i for i, e in enumerate(episodes)}
+        records.sort(key=lambda r: order[r.episode_id])
+        return records, pa.concat_tables(tables)
+
+    def _records(self, episodes, finals, rows):
+        """EpisodeRecords and the decisions table of finished episodes from their per-decision log rows."""
         records = []
-        for i, e in enumerate(episodes):
-            steps = int(active[i].sum())
-            path = np.concatenate([np.asarray(e.start_pos, float)[None], end[i, :steps]])
+        for e, f, rs in zip(episodes, finals, rows):
+            end = np.array([r.end_position for r in rs]).reshape(-1, 3)
             records.append(M.EpisodeRecord(
                 episode_id=e.episode_id, split=e.split, difficulty=e.difficulty, target=e.target_position,
-                reference_path=e.reference_path, reference_length=e.reference_length, path=path,
-                waypoints=wp[i, :steps], stop_index=int(state.stop_index[i]),
-                stop_position=state.stop_position[i], collision=bool(state.collision[i]),
-                termination=TERMINATIONS[int(state.termination[i])], tokens=int(state.tokens[i]),
-                decisions=steps))
-        dec = [lg.decision for lg in logs]
-        stack = lambda f: np.stack([f(x) for x in dec], 1)[:n]  # noqa: E731
+                reference_path=e.reference_path, reference_length=e.reference_length,
+                path=np.concatenate([np.asarray(e.start_pos, float)[None], end]),
+                waypoints=np.array([r.decision.waypoint for r in rs]).reshape(-1, 3),
+                stop_index=int(f.stop_index), stop_position=f.stop_position, collision=bool(f.collision),
+                termination=TERMINATIONS[int(f.termination)], tokens=int(f.tokens), decisions=len(rs)))
+        n_max = max(len(rs) for rs in rows)
+        template = rows[0][0]
+        padded = []
+        for rs in rows:
+            fill = [jax.tree.map(np.zeros_like, template)] * (n_max - len(rs))
+            padded.append(jax.tree.map(lambda *a: np.stack(a), *(rs + fill)))
+        logs = jax.tree.map(lambda *a: np.stack(a), *padded)                     # (E, S, ...)
+        active = np.arange(n_max)[None, :] < np.array([len(rs) for rs in rows])[:, None]
+        dec = logs.decision
         table = R.decisions_from_arrays(
-            [e.episode_id for e in episodes], active, np.stack([lg.position for lg in logs], 1)[:n],
-            stack(lambda x: x.candidates),
-            {t: stack(lambda x, t=t: getattr(x.scores, t)) for t in R.SCORE_TERMS},
-            stack(lambda x: x.chosen), wp, stack(lambda x: x.tokens), np.stack([lg.stop for lg in logs], 1)[:n])
+            [e.episode_id for e in episodes], active, logs.position, dec.candidates,
+            {t: getattr(dec.scores, t) for t in R.SCORE_TERMS}, dec.chosen, dec.waypoint, dec.tokens, logs.stop)
         return records, table
 
 
@@ -380,38 +433,43 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
              *, par: int | None = None, ser: int | None = None, out_dir=None, run_config: dict | None = None,
              resume: bool = False, overwrite: bool = False, seed: int = 0, host_proposer=None, progress=None,
              evaluator: Evaluator | None = None):
-    """Evaluate episodes in batches; optionally write a results folder (resumable). Returns
-    (records, metrics dict, timing dict). `progress(done, decision, active)` is called after every decision."""
+    """Evaluate episodes (continuous batching); optionally write a results folder, one part per
+    `batch_size` finished episodes (resumable). Returns (records in input order, metrics dict, timing dict).
+    `progress(done, decision, active)` is called after every decision, and with decision=None after each
+    written part."""
     ev = evaluator or Evaluator(config, host_proposer=host_proposer)
     params = params or ev.default_params(par, ser)
     writer = None
-    todo = list(episodes)
+    episodes = list(episodes)
+    index = {e.episode_id: i for i, e in enumerate(episodes)}
+    todo = episodes
     if out_dir is not None:
         writer = R.RunWriter(out_dir, run_config or {"eval": dataclasses.asdict(config)}, resume=resume,
                              overwrite=overwrite)
         done = writer.done_episode_ids()
         todo = [e for e in episodes if e.episode_id not in done]
-    all_records = []
+    all_records: list[M.EpisodeRecord] = []
     t0 = time.perf_counter()
-    compile_s = None
-    index = {e.episode_id: i for i, e in enumerate(episodes)}
-    for start in range(0, len(todo), config.batch_size):
-        batch = todo[start:start + config.batch_size]
-        tb = time.perf_counter()
-        offset = index[batch[0].episode_id]
-        n_done = len(all_records)
-        records, table = ev.run_batch(batch, params, seed, offset,
-                                      on_decision=(lambda d, a, n=n_done: progress(n, d, a)) if progress else None)
-        if compile_s is None:
-            compile_s = time.perf_counter() - tb
+    first_decision_s = None
+
+    def on_decision(d, active):
+        nonlocal first_decision_s
+        if first_decision_s is None:
+            first_decision_s = time.perf_counter() - t0
+        if progress:
+            progress(len(all_records), d, active)
+
+    for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
         all_records += records
         if writer is not None:
             writer.append(records, table)
         if progress:
             progress(len(all_records), None, None)
     wall = time.perf_counter() - t0
+    all_records.sort(key=lambda r: index[r.episode_id])
     if writer is not None:
         metrics = writer.finalize()
     else:
         metrics = M.compute_metrics(all_records) if all_records else {}
-    return all_records, metrics, {"wall_s": wall, "first_batch_s": compile_s or 0.0, "episodes": len(todo)}
+    return all_records, metrics, {"wall_s": wall, "first_decision_s": first_decision_s or 0.0,
+                                  "episodes": len(todo)}
