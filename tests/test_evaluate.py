@@ -137,3 +137,21 @@ def test_cli_run_writes_a_results_folder(tmp_path, capsys):
     assert "CI_UO NE" in printed and "surrogate (Par 2, Ser 1)" in printed
     assert json.loads((out / "metrics.json").read_text())["ci_uo"]["n"] == 2
     assert cli.main(["run", "--split", "ci_uo", "--episodes", "2", "--out", str(out), "--quiet"]) == 2
+
+
+def test_rescoring_a_run_reproduces_its_choices_and_counts_changes(run):
+    from ttsjax import rescore
+
+    _, recs, _, out = run
+    same = rescore.rescore(out, weights=(0.5, 0.3, 0.2), alpha=10.0)
+    assert same["n"] == len(recs) and same["changed"] == 0     # re-rendered views + stored candidates = the run
+    progress_only = rescore.rescore(out, weights=(0.0, 0.0, 1.0))
+    # Pure progress picks the longest candidate: check against the stored candidates directly.
+    first = rescore.first_decisions(out)
+    starts = {e.episode_id: e.start_pos for e in episodes.load_split("ci_ts")}
+    lengths = np.linalg.norm(first["candidates"] - np.array([starts[i] for i in first["episode_id"]])[:, None],
+                             axis=-1)
+    expected = int((np.argmax(lengths, -1) != first["chosen"]).sum())
+    assert progress_only["changed"] == expected
+    with pytest.raises(FileNotFoundError):
+        rescore.rescore(out / "nope")
