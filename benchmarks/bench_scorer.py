@@ -1,5 +1,8 @@
-"""Scorer throughput (candidates scored per second): the jitted JAX scorer against two NumPy versions of the
-same published formula (the tests' plain reference, one decision and candidate at a time, and a vectorised one), at N x B = 8 x 4096 and 64 x 4096 with five 32^2 depth views, and the pipeline's
+"""Scorer throughput (candidates scored per second): the jitted JAX scorer against two NumPy versions.
+
+Both NumPy versions compute the same published formula: the tests' plain reference (one decision and one
+candidate at a time) and a vectorised one. Sizes N x B = 8 x 4096 and 64 x 4096 with five 32^2 depth views;
+also the pipeline's
 decisions per second with the surrogate VLM (Par 3, Ser 2). Writes results/bench/scorer.json.
 
     python benchmarks/bench_scorer.py [--repeats 5]
@@ -106,8 +109,9 @@ def main():
                "speedup_vs_loop_reference": t_loop / t_jax,
                "corridor_s": t_corr, "corridor_candidates_per_s": n * b / t_corr}
         rows.append(row)
-        print(f"N={n:3d} B={b}: JAX {n * b / t_jax / 1e6:7.2f} M cand/s  NumPy {n * b / t_np / 1e6:6.2f} M cand/s  "
-              f"ratio {t_np / t_jax:5.1f}x  loop reference {n * b / t_loop / 1e6:6.3f} M cand/s (JAX {t_loop / t_jax:5.0f}x)  corridor {n * b / t_corr / 1e6:6.2f} M cand/s  (compile {compile_s:.2f} s)")
+        print(f"N={n:3d} B={b}: JAX {n * b / t_jax / 1e6:7.2f} M cand/s  NumPy {n * b / t_np / 1e6:6.2f} M cand/s "
+              f"(JAX {t_np / t_jax:4.1f}x)  loop reference {n * b / t_loop / 1e6:6.3f} M cand/s "
+              f"(JAX {t_loop / t_jax:4.0f}x)  corridor {n * b / t_corr / 1e6:6.2f} M cand/s  compile {compile_s:.2f} s")
 
     # Pipeline decisions per second: surrogate VLM, Par 3 Ser 2, paper score, 32^2 views, B episodes.
     config = pipeline.PipelineConfig(p_max=3, s_max=2)

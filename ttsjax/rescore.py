@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
 
-from ttsjax import collision, depth as depth_lib, maps, scoring
+from ttsjax import collision, maps, scoring
+from ttsjax import depth as depth_lib
 from ttsjax.episodes import SPLITS, episode_bearing, load_split
 from ttsjax.scene import Geoms
 
