@@ -198,8 +198,8 @@ class Evaluator:
         if config.depth_backend == "mujoco":
             self.depth_host = depth_lib.DepthHost(config.resolution)
         self.depth_fn = depth_lib.make_depth_fn(config.depth_backend, config.resolution, host=self.depth_host)
-        self._observe = jax.jit(jax.vmap(self._observe_one))
-        self._act = jax.jit(jax.vmap(self._act_one, in_axes=(0, 0, 0, 0, 0, None)))
+        self._observe_jit = jax.jit(self._observe)
+        self._act_jit = jax.jit(self._act)
         self._step = jax.jit(self._step_batch)
         self._select = pipeline.make_select(self.pipe)
 
@@ -215,10 +215,22 @@ class Evaluator:
                           detect_prob=jnp.float32(0.6))
 
     # ---- the pure single-episode pieces -----------------------------------------------------------------
-    def _observe_one(self, ep: EpisodeArrays, state: LoopState) -> proposers.Observation:
+    def _observe(self, eps: EpisodeArrays, state: LoopState) -> proposers.Observation:
+        """Batch: depth views, then the rest per episode. The JAX caster runs under `lax.map`: its culling
+        loops then stop per episode, not at the batch's slowest (measured ~2x faster than vmap), and an
+        ended episode's slot costs nothing (its views are not used)."""
         pos, yaw = state.uav.position, state.uav.yaw
-        geom_arg = ep.host_id if self.config.depth_backend == "mujoco" else ep.geoms
-        depth = self.depth_fn(geom_arg, pos, yaw)
+        if self.config.depth_backend == "mujoco":
+            depth = jax.vmap(self.depth_fn)(eps.host_id, pos, yaw)      # one host call for the batch
+        else:
+            res = self.config.resolution
+            blank = jnp.full((5, res, res), 100.0, jnp.float32)
+            depth = jax.lax.map(lambda x: jax.lax.cond(x[3], lambda: self.depth_fn(x[0], x[1], x[2]), lambda: blank),
+                                (eps.geoms, pos, yaw, state.active))
+        return jax.vmap(self._observation_one)(eps, state, depth)
+
+    def _observation_one(self, ep: EpisodeArrays, state: LoopState, depth) -> proposers.Observation:
+        pos, yaw = state.uav.position, state.uav.yaw
         cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
         hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth)
         return proposers.Observation(position=pos, yaw=yaw, depth=depth, cam_pos=cam_pos, cam_mat=cam_mat,
@@ -240,12 +252,22 @@ class Evaluator:
                                               params.proposer, params.score, params.par, params.ser, self.pipe,
                                               geoms=geoms)
 
-    def _act_one(self, key, ep: EpisodeArrays, state: LoopState, obs, decision, params: EvalParams):
+    def _act(self, keys, eps: EpisodeArrays, state: LoopState, obs, decision, params: EvalParams):
+        """Batch: fly (vmap), check every physics step for a collision (`lax.map`, so the culled loop stops
+        per episode), then the stop detector and the termination rules (vmap)."""
+        ok = jnp.all(jnp.isfinite(decision.waypoint), axis=-1, keepdims=True)
+        waypoint = jnp.where(ok, decision.waypoint, obs.position)      # an unusable answer: hover in place
+        result = jax.vmap(self.fly, in_axes=(0, 0, None, None))(state.uav, waypoint, params.gains, params.max_speed)
+        positions = jnp.concatenate([obs.position[:, None], result.positions], axis=1)
+        r = self.quad.body_radius
+        hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
+                                                 lambda: jnp.int32(-1)), (eps.geoms, positions, state.active))
+        return jax.vmap(self._finish_one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
+            keys, eps, state, decision, result, positions, hit, params)
+
+    def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
+                    params: EvalParams):
         cfg = self.config
-        waypoint = jnp.where(jnp.all(jnp.isfinite(decision.waypoint)), decision.waypoint, obs.position)
-        result = self.fly(state.uav, waypoint, params.gains, params.max_speed)
-        positions = jnp.concatenate([obs.position[None], result.positions])
-        hit = collision.first_collision(ep.geoms, positions, self.quad.body_radius)
         collided = hit >= 0
         end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
         uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
@@ -282,17 +304,16 @@ class Evaluator:
         """One decision for the whole batch (JAX-native proposer): observe, decide, act."""
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
         state = state.replace(key=keys[:, 0])
-        obs = jax.vmap(self._observe_one)(eps, state)
+        obs = self._observe(eps, state)
         decision = jax.vmap(self._decide_one, in_axes=(0, 0, 0, None))(keys[:, 1], eps, obs, params)
-        new, end_pos, stop = jax.vmap(self._act_one, in_axes=(0, 0, 0, 0, 0, None))(
-            keys[:, 2], eps, state, obs, decision, params)
+        new, end_pos, stop = self._act(keys[:, 2], eps, state, obs, decision, params)
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
 
     def _host_step(self, eps, state, params, slot_episodes):
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
         state = state.replace(key=keys[:, 0])
-        obs = self._observe(eps, state)
+        obs = self._observe_jit(eps, state)
         obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
         obs_host["instruction"] = [e.instruction if e is not None else "" for e in slot_episodes]
         obs_host["episode_id"] = [e.episode_id if e is not None else "" for e in slot_episodes]
@@ -300,7 +321,7 @@ class Evaluator:
         decision = pipeline.explore_refine_select_host(
             self.proposer, obs_host, obs, goal, params.score, int(params.par), int(params.ser), self.pipe,
             self._select)
-        new, end_pos, stop = self._act(keys[:, 2], eps, state, obs, decision, params)
+        new, end_pos, stop = self._act_jit(keys[:, 2], eps, state, obs, decision, params)
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
 
