@@ -35,7 +35,7 @@ import numpy as np
 import pyarrow as pa
 from flax import struct
 
-from ttsjax import assistant, collision, detector, flight, maps, objects, pipeline, proposers
+from ttsjax import assistant, collision, detector, flight, maps, objects, pipeline, proposers, text
 from ttsjax import depth as depth_lib
 from ttsjax import metrics as M
 from ttsjax import results as R
@@ -107,7 +107,8 @@ class EpisodeArrays:
     """One episode on the device. geoms (G): target, distractors, then the map; owner (G,) -1 map, 0 target,
     d >= 1 distractor d; target (3,) centre; distractors (D, 3) centres, distractor_valid (D,);
     ref_path (P, 3), ref_valid (P,); bearing (3,) world direction of the instruction's bearing;
-    start_yaw (); host_id () int32 index for the host depth backend; real () False for batch padding."""
+    start (); host_id () int32 index for the host depth backend; instruction (L,) int32 token ids;
+    real () False for batch padding."""
 
     geoms: collision.DeviceGeoms
     owner: jax.Array
@@ -119,6 +120,7 @@ class EpisodeArrays:
     bearing: jax.Array
     start: flight.UAVState
     host_id: jax.Array
+    instruction: jax.Array
     real: jax.Array
 
 
@@ -176,7 +178,7 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
         ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
         start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
-        host_id=jnp.int32(host_id), real=jnp.bool_(True))
+        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True))
 
 
 def _bucket(n: int, step: int) -> int:
@@ -234,7 +236,8 @@ class Evaluator:
         cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
         hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth)
         return proposers.Observation(position=pos, yaw=yaw, depth=depth, cam_pos=cam_pos, cam_mat=cam_mat,
-                                     fovy=jnp.float32(90.0), step=state.step, hint=hint, bearing=ep.bearing)
+                                     fovy=jnp.float32(90.0), step=state.step, hint=hint, bearing=ep.bearing,
+                                     instruction=ep.instruction)
 
     def _goal(self, key, ep, obs):
         if self.config.goal_mode == "bearing":

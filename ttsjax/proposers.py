@@ -34,7 +34,8 @@ class Observation:
 
     position (3,) m; yaw () rad; depth (K, H, W) m; cam_pos (K, 3); cam_mat (K, 3, 3) camera-to-world;
     fovy () degrees; step () int decision index; hint () int index into HINTS;
-    bearing (3,) unit world direction of the instruction's initial bearing (from the start pose).
+    bearing (3,) unit world direction of the instruction's initial bearing (from the start pose);
+    instruction (L,) int32 token ids of the instruction text (`ttsjax.text.encode`), or None.
     """
 
     position: jax.Array
@@ -46,6 +47,7 @@ class Observation:
     step: jax.Array
     hint: jax.Array
     bearing: jax.Array
+    instruction: jax.Array | None = None
 
 
 @struct.dataclass
@@ -312,6 +314,11 @@ class StraightToGoal:
 
     def refine(self, key, obs, info, params, candidate, round_index):
         return candidate, jnp.int32(0)
+
+
+class ProposerUnavailable(RuntimeError):
+    """A host proposer cannot answer at all (e.g. the VLM server went away after its retries). The evaluator
+    stops cleanly: finished episodes are kept and `--resume` continues the run."""
 
 
 class HostProposer(Protocol):

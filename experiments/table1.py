@@ -1,0 +1,118 @@
+"""Table 1 of the paper, replicated: Random, Fixed Action, Straight-to-goal, the single pass (Par 1, Ser 1) and
+Explore-Refine-Select (Par 3, Ser 2) on ts, uo, um; NE, SR, OSR, SPL with bootstrap 95 % intervals, next to the
+paper's figures. One more row goes past the paper: Par 3, Ser 2 with the candidate-conditioned `corridor`
+safety term. Writes results/table1/: config.json, metrics.json, table.md, table.csv. Each method's run
+folder (results/table1/runs/<method>/, not committed) resumes after an interruption.
+
+    python experiments/table1.py                      # full splits (3,005 episodes per method)
+    python experiments/table1.py --episodes 32        # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from ttsjax import episodes as E  # noqa: E402
+from ttsjax import evaluate as EV  # noqa: E402
+
+SPLITS = ("ts", "uo", "um")
+PAPER = {  # NE, SR, OSR, SPL per split (REFERENCE.md)
+    "Random": {"ts": (222.20, 0.14, 0.21, 0.07), "uo": (260.14, 0.16, 0.16, 0.16), "um": (202.98, 0.0, 0.0, 0.0)},
+    "Fixed Action": {"ts": (188.61, 2.27, 8.16, 1.40), "uo": (212.84, 3.66, 9.54, 2.16),
+                     "um": (180.47, 0.52, 2.61, 0.39)},
+    "TravelUAV (Par 1, Ser 1)": {"ts": (110.99, 22.94, 44.92, 19.50), "uo": (124.79, 24.48, 41.49, 21.53),
+                                 "um": (143.08, 5.32, 15.45, 4.61)},
+    "Ours (Par 3, Ser 2)": {"ts": (106.32, 24.96, 47.39, 20.93), "uo": (121.11, 25.76, 43.08, 22.66),
+                            "um": (135.58, 6.26, 16.81, 5.26)},
+}
+METHODS = [  # (row label, paper row, proposer, par, ser, safety)
+    ("Random", "Random", "random", 1, 1, "paper"),
+    ("Fixed Action", "Fixed Action", "fixed", 1, 1, "paper"),
+    ("Straight-to-goal (privileged)", None, "straight", 1, 1, "paper"),
+    ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper"),
+    ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor"),
+]
+
+
+def slug(label: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in label.lower()).strip("_")
+
+
+def fmt(m, key):
+    v, ci = m.get(key), m.get(f"{key}_ci")
+    if v is None:
+        return "n/a"
+    return f"{v:.1f} [{ci[0]:.1f}, {ci[1]:.1f}]" if ci and None not in ci else f"{v:.1f}"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=None, help="first N of each split (default: all)")
+    ap.add_argument("--engine", default="rigid", help="rigid (default here: agrees with mjx to 5e-7 m) or mjx")
+    ap.add_argument("--resolution", type=int, default=16)
+    ap.add_argument("--batch-size", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="results/table1")
+    args = ap.parse_args()
+    out = Path(args.out)
+    eps = []
+    for s in SPLITS:
+        eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
+    rows, timings = [], {}
+    for label, paper_row, proposer, par, ser, safety in METHODS:
+        config = EV.EvalConfig(proposer=proposer, p_max=par, s_max=ser, safety=safety, engine=args.engine,
+                               resolution=args.resolution, batch_size=args.batch_size)
+        run_config = {"method": label, "eval": dataclasses.asdict(config), "par": par, "ser": ser,
+                      "episodes_per_split": args.episodes, "seed": args.seed}
+        t0 = time.perf_counter()
+        _, metrics, _ = EV.evaluate(eps, config, par=par, ser=ser, out_dir=out / "runs" / slug(label),
+                                    run_config=run_config, resume=True, seed=args.seed)
+        timings[label] = time.perf_counter() - t0
+        rows.append((label, paper_row, metrics))
+        print(f"{label}: " + "  ".join(f"{s} SR {metrics[s]['SR']:.1f}" for s in SPLITS if s in metrics)
+              + f"  ({timings[label]:.0f} s)", flush=True)
+    header = ["method"] + [f"{s.upper()} {k}" for s in SPLITS for k in ("NE", "SR", "OSR", "SPL")]
+    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    table_csv = []
+    for label, paper_row, metrics in rows:
+        md.append("| " + " | ".join([label] + [fmt(metrics.get(s, {}), k) for s in SPLITS
+                                               for k in ("NE", "SR", "OSR", "SPL")]) + " |")
+        if paper_row:
+            md.append("| " + " | ".join([f"*paper: {paper_row}*"] + [f"*{v:.2f}*" for s in SPLITS
+                                                                      for v in PAPER[paper_row][s]]) + " |")
+        for s in SPLITS:
+            m = metrics.get(s, {})
+            table_csv.append({"method": label, "split": s, **{k: m.get(k) for k in (
+                "n", "NE", "SR", "OSR", "SPL", "collision", "tokens", "decisions")},
+                **{f"{k}_lo": (m.get(f"{k}_ci") or [None, None])[0] for k in ("SR", "OSR", "SPL", "NE")},
+                **{f"{k}_hi": (m.get(f"{k}_ci") or [None, None])[1] for k in ("SR", "OSR", "SPL", "NE")}})
+    md.append("")
+    counts = ", ".join(f"{s} {sum(e.split == s for e in eps)}" for s in SPLITS)
+    md.append(f"Episodes per method: {len(eps)} ({counts}); physics `{args.engine}`, {args.resolution}² depth "
+              "views; intervals are bootstrap 95 % (1,000 resamples).")
+    md.append("Wall time per method (2 CPU cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table_csv[0]))
+        w.writeheader()
+        w.writerows(table_csv)
+    (out / "metrics.json").write_text(json.dumps({label: m for label, _, m in rows}, indent=1))
+    (out / "config.json").write_text(json.dumps({"command": "python experiments/table1.py " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
+        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety"), m)) for m in METHODS],
+        "timings_s": timings}, indent=1))
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
