@@ -16,6 +16,8 @@ Engines (chosen by name when the flight is built, never silently):
 
 from __future__ import annotations
 
+import contextlib
+import io
 from typing import Callable
 
 import jax
@@ -111,7 +113,8 @@ class FlightResult:
 
 def mjx_step_fn(params: QuadParams) -> StepFn:
     """(qpos, qvel, ctrl) -> (qpos, qvel) by `mjx.step`, rebuilding data from one template each step."""
-    from mujoco import mjx
+    with contextlib.redirect_stdout(io.StringIO()):  # mjx prints "Failed to import warp" when warp is absent
+        from mujoco import mjx
 
     model = mjx.put_model(flight_model(params), impl="jax")
     template = mjx.make_data(model)

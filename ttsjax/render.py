@@ -141,6 +141,9 @@ class ViewRenderer:
         model.vis.map.zfar = FAR / model.stat.extent
         data = mujoco.MjData(model)
         renderer = _make_renderer(model, self.size)
+        # Shadows over a city-sized scene alias badly (and cost 3x the time); reflections add nothing.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         entry = (model, data, renderer)
         self._cache[key] = entry
         while len(self._cache) > self.cache_size:

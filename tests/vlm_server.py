@@ -1,0 +1,92 @@
+"""A scripted OpenAI-compatible chat-completions server on loopback (real sockets) for the VLM tests."""
+
+from __future__ import annotations
+
+import http.server
+import json
+import threading
+import time
+
+
+def default_reply(body: dict, index: int) -> str:
+    """A deterministic waypoint from the request's seed and choice index (refinements shorten the plan)."""
+    seed = int(body.get("seed", 0)) + index
+    last = body["messages"][-1]["content"]
+    refine = isinstance(last, str) and "reconsider" in last
+    x = 4.0 + seed % 5 - (1.5 if refine else 0.0)
+    return json.dumps({"x": x, "y": float(seed % 3 - 1), "z": 0.25})
+
+
+class ScriptedServer:
+    """`reply(body, choice_index) -> str` content; `supports_n`: True, False (400 on n > 1) or "ignore"
+    (answers one choice); `supports_schema`: False gives 400 to `response_format`; `statuses`: HTTP statuses
+    returned by the first requests, in order (e.g. [429]); `delay(request_number) -> seconds` before answering;
+    `usage` = (prompt_tokens, completion_tokens per choice). `requests` holds the bodies received."""
+
+    def __init__(self, reply=default_reply, supports_n=True, supports_schema=True, statuses=(), delay=None,
+                 usage=(100, 10)):
+        self.reply, self.supports_n, self.supports_schema = reply, supports_n, supports_schema
+        self.statuses, self.delay, self.usage = list(statuses), delay, usage
+        self.requests: list[dict] = []
+        self.lock = threading.Lock()
+        server = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):
+                pass
+
+            def _send(self, status, obj):
+                data = json.dumps(obj).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                if status == 429:
+                    self.send_header("Retry-After", "0")
+                self.end_headers()
+                self.wfile.write(data)
+
+            def do_POST(self):
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                with server.lock:
+                    server.requests.append(body)
+                    count = len(server.requests)
+                    status = server.statuses.pop(0) if server.statuses else 200
+                if server.delay is not None:
+                    time.sleep(server.delay(count))
+                if status != 200:
+                    return self._send(status, {"error": {"message": f"scripted {status}"}})
+                if not self.path.endswith("/v1/chat/completions"):
+                    return self._send(404, {"error": {"message": "not found"}})
+                n = int(body.get("n", 1))
+                if n > 1 and server.supports_n is False:
+                    return self._send(400, {"error": {"message": "n > 1 is not supported"}})
+                if "response_format" in body and not server.supports_schema:
+                    return self._send(400, {"error": {"message": "response_format is not supported"}})
+                if server.supports_n == "ignore":
+                    n = 1
+                choices = [{"index": i, "message": {"role": "assistant", "content": server.reply(body, i)},
+                            "finish_reason": "stop"} for i in range(n)]
+                p, c = server.usage
+                self._send(200, {"id": f"cmpl-{count}", "object": "chat.completion", "model": body.get("model"),
+                                 "choices": choices,
+                                 "usage": {"prompt_tokens": p, "completion_tokens": c * n,
+                                           "total_tokens": p + c * n}})
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.port = self.httpd.server_address[1]
+        self.url = f"http://127.0.0.1:{self.port}/v1"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stop()
