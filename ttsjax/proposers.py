@@ -126,11 +126,17 @@ def _rotz(v, angle):
     return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
 
 
+def observed_through(obs: Observation, points):
+    """For world points (..., 3): the depth observed through each in every view (..., K), whether that view sees
+    the point (..., K), and the point's distance from the camera (..., K)."""
+    k, h, w = obs.depth.shape
+    row, col, seen, dist = project_points(points, obs.cam_pos, obs.cam_mat, obs.fovy, h, w)
+    return clean_depth(obs.depth).reshape(k, h * w)[jnp.arange(k), row * w + col], seen, dist
+
+
 def visible(obs: Observation, point, max_range):
     """Whether `point` is within `max_range` and its line of sight is clear in some depth view."""
-    k, h, w = obs.depth.shape
-    row, col, seen, dist = project_points(point, obs.cam_pos, obs.cam_mat, obs.fovy, h, w)
-    observed = clean_depth(obs.depth).reshape(k, h * w)[jnp.arange(k), row * w + col]
+    observed, seen, dist = observed_through(obs, point)
     clear = seen & (observed >= dist - 1.0)
     return jnp.any(clear) & (jnp.linalg.norm(point - obs.position) <= max_range)
 
@@ -220,9 +226,7 @@ _AVOID_OFFSETS = jnp.deg2rad(jnp.array([0.0, 25.0, -25.0, 50.0, -50.0, 75.0, -75
 def free_distance(obs: Observation, directions):
     """Observed free distance (m) along unit world directions (..., 3): the depth of the pixel each falls in,
     in the first view that sees it; `max_depth` (100 m) where no view does (e.g. straight up)."""
-    k, h, w = obs.depth.shape
-    row, col, seen, _ = project_points(obs.position + directions, obs.cam_pos, obs.cam_mat, obs.fovy, h, w)
-    observed = clean_depth(obs.depth).reshape(k, h * w)[jnp.arange(k), row * w + col]
+    observed, seen, _ = observed_through(obs, obs.position + directions)
     return jnp.min(jnp.where(seen, observed, 100.0), axis=-1)
 
 
@@ -238,11 +242,9 @@ def _free_direction(obs: Observation, direction, needed):
 
 def _shorten_to_clearance(obs: Observation, candidate, margin, samples: int = 16):
     """Cut the segment position -> candidate where it first runs within `margin` of an observed surface."""
-    k, h, w = obs.depth.shape
     t = jnp.arange(1, samples + 1) / samples
     q = obs.position + t[:, None] * (candidate - obs.position)
-    row, col, seen, dist = project_points(q, obs.cam_pos, obs.cam_mat, obs.fovy, h, w)
-    observed = clean_depth(obs.depth).reshape(k, h * w)[jnp.arange(k), row * w + col]
+    observed, seen, dist = observed_through(obs, q)
     blocked = jnp.any(seen & (observed - dist < margin), axis=-1)               # (S,)
     first = jnp.argmax(blocked)
     keep = jnp.where(jnp.any(blocked), jnp.maximum(first, 0) / samples, 1.0)
@@ -257,63 +259,54 @@ class BaselineParams:
     fixed_step: jax.Array = 5.0
 
 
-@dataclasses.dataclass(frozen=True)
-class RandomProposer:
-    """A random waypoint each decision: uniform direction on the sphere, length uniform in (0, step_max]."""
+class _Baseline:
+    """Shared by the baselines: BaselineParams, and no refinement (a refinement round repeats the plan)."""
 
-    name: str = "random"
-    jax_native: bool = True
+    jax_native = True
 
     def default_params(self):
         return BaselineParams()
+
+    def refine(self, key, obs, info, params, candidate, round_index):
+        return candidate, jnp.int32(0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomProposer(_Baseline):
+    """A random waypoint each decision: uniform direction on the sphere, length uniform in (0, step_max]."""
+
+    name: str = "random"
 
     def propose(self, key, obs, info, params):
         k_d, k_l = jax.random.split(key)
         direction = _unit(jax.random.normal(k_d, (3,)))
         return obs.position + direction * params.step_max * jax.random.uniform(k_l, minval=1e-3), jnp.int32(0)
 
-    def refine(self, key, obs, info, params, candidate, round_index):
-        return candidate, jnp.int32(0)
-
 
 @dataclasses.dataclass(frozen=True)
-class FixedActionProposer:
+class FixedActionProposer(_Baseline):
     """Keywords mapped to fixed manoeuvres: the first decision turns to the instruction's bearing; after that
     the assistant hint picks one of: cruise = `fixed_step` ahead, left / right = turn 90 degrees and step,
     take off / landing = `fixed_step` up / down; no hint = cruise."""
 
     name: str = "fixed"
-    jax_native: bool = True
-
-    def default_params(self):
-        return BaselineParams()
 
     def propose(self, key, obs, info, params):
         hint_dir = _hint_direction(obs.replace(hint=jnp.where(obs.hint == HINT_NONE, HINT_CRUISE, obs.hint)))
         direction = jnp.where(obs.step == 0, obs.bearing, hint_dir)
         return obs.position + params.fixed_step * direction, jnp.int32(0)
 
-    def refine(self, key, obs, info, params, candidate, round_index):
-        return candidate, jnp.int32(0)
-
 
 @dataclasses.dataclass(frozen=True)
-class StraightToGoal:
+class StraightToGoal(_Baseline):
     """No VLM: fly at the target (privileged) with the same step cap; the bound a VLM must beat."""
 
     name: str = "straight"
-    jax_native: bool = True
-
-    def default_params(self):
-        return BaselineParams()
 
     def propose(self, key, obs, info, params):
         rel = info.target - obs.position
         dist = jnp.linalg.norm(rel)
         return obs.position + _unit(rel) * jnp.minimum(dist, params.step_max), jnp.int32(0)
-
-    def refine(self, key, obs, info, params, candidate, round_index):
-        return candidate, jnp.int32(0)
 
 
 class ProposerUnavailable(RuntimeError):

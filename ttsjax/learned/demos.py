@@ -24,6 +24,7 @@ keyed by the config's hash; nothing is committed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -176,6 +177,7 @@ def _episode_poses(ep, index: int, cfg: DemoConfig):
     return pos, base, yaw, kind
 
 
+@functools.lru_cache(maxsize=4)
 def _make_chunk_fn(resolution: int, clearance: float):
     depth_fn = depth_lib.make_depth_fn("jax", resolution)
 

@@ -1,0 +1,163 @@
+"""The OpenAI-compatible client and the reply parser against a scripted loopback server."""
+
+import json
+import time
+
+import pytest
+from vlm_server import ScriptedServer
+
+from ttsjax.proposers import ProposerUnavailable
+from ttsjax.vlm import parse
+from ttsjax.vlm.client import Call, ChatClient, split_tokens
+
+MSG = [{"role": "user", "content": "go"}]
+
+
+def _client(server, **kw):
+    kw = {"timeout": 2.0, "max_retries": 2, "backoff": 0.01, "backoff_max": 0.05, **kw}
+    return ChatClient(server.url if server else "http://127.0.0.1:9/v1", "test-model", **kw)
+
+
+def test_n_native_one_request_and_tokens_split():
+    with ScriptedServer(usage=(100, 10)) as s:
+        c = _client(s)
+        out = c.complete(Call(MSG, n=3, seed=7))
+        assert len(s.requests) == 1 and s.requests[0]["n"] == 3 and s.requests[0]["seed"] == 7
+        assert s.requests[0]["response_format"]["type"] == "json_schema"
+        assert c.use_n is True and c.structured is True
+        assert out.prompt_tokens == 100 and out.completion_tokens == 30 and sum(out.tokens) == 130
+        assert out.tokens == split_tokens(130, 3) == [44, 43, 43]
+        assert [json.loads(t)["x"] for t in out.texts] == [4.0 + (7 + i) % 5 for i in range(3)]
+
+
+def test_n_rejected_falls_back_to_seeded_requests_and_remembers():
+    with ScriptedServer(supports_n=False, usage=(50, 5)) as s:
+        c = _client(s)
+        out = c.complete(Call(MSG, n=3, seed=10))
+        assert c.use_n is False
+        singles = [r for r in s.requests if r.get("n", 1) == 1]
+        assert sorted(r["seed"] for r in singles) == [10, 11, 12]
+        assert out.tokens == [55, 55, 55] and out.prompt_tokens == 150
+        before = len(s.requests)
+        c.complete(Call(MSG, n=2, seed=0))
+        assert len(s.requests) - before == 2  # no second try with n
+
+
+def test_n_ignored_tops_up_with_seeds():
+    with ScriptedServer(supports_n="ignore") as s:
+        c = _client(s)
+        out = c.complete(Call(MSG, n=3, seed=0))
+        assert len(out.texts) == 3 and all(out.texts) and c.use_n is False
+        assert sorted(r["seed"] for r in s.requests) == [0, 1, 2]
+
+
+def test_schema_rejected_falls_back_to_text():
+    with ScriptedServer(supports_schema=False) as s:
+        c = _client(s)
+        out = c.complete(Call(MSG, n=1, seed=0))
+        assert out.error is None and c.structured is False
+        assert "response_format" in s.requests[0] and "response_format" not in s.requests[-1]
+
+
+def test_429_then_success_backs_off():
+    with ScriptedServer(statuses=[429, 429]) as s:
+        c = _client(s)
+        out = c.complete(Call(MSG, n=1, seed=0))
+        assert out.error is None and len(s.requests) == 3 and c.stats["retries"] == 2
+
+
+def test_timeout_retries_then_counted_failure():
+    with ScriptedServer(delay=lambda k: 0.6) as s:
+        c = _client(s, timeout=0.2, max_retries=1)
+        t0 = time.perf_counter()
+        out = c.complete(Call(MSG, n=2, seed=0))
+        assert out.error.startswith("timeout") and out.texts == ["", ""] and out.tokens == [0, 0]
+        assert len(s.requests) == 2 and time.perf_counter() - t0 < 2.0
+
+
+def test_timeout_then_answer():
+    with ScriptedServer(delay=lambda k: 0.5 if k == 1 else 0.0) as s:
+        out = _client(s, timeout=0.2).complete(Call(MSG, n=1, seed=0))
+        assert out.error is None and len(s.requests) == 2
+
+
+def test_consistent_5xx_raises_unavailable():
+    with ScriptedServer(statuses=[503] * 10) as s:
+        with pytest.raises(ProposerUnavailable, match="503"):
+            _client(s).complete(Call(MSG, n=1, seed=0))
+        assert len(s.requests) == 3  # one try + 2 retries
+
+
+def test_connection_refused_raises_unavailable_quickly():
+    s = ScriptedServer()
+    url = s.url
+    s.stop()
+    c = ChatClient(url, "m", timeout=0.2, max_retries=2, backoff=0.01, backoff_max=0.02)
+    t0 = time.perf_counter()
+    with pytest.raises(ProposerUnavailable, match="unreachable"):
+        c.complete_many([Call(MSG, n=1, seed=i) for i in range(3)])
+    assert time.perf_counter() - t0 < 3.0
+
+
+def test_bounded_concurrency():
+    active, peak = [0], [0]
+    import threading
+    lock = threading.Lock()
+
+    def slow(k):
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(0.05)
+        with lock:
+            active[0] -= 1
+        return 0.0
+
+    with ScriptedServer(delay=slow) as s:
+        outs = _client(s, max_concurrency=2).complete_many([Call(MSG, n=1, seed=i) for i in range(6)])
+        assert len(outs) == 6 and all(o.error is None for o in outs) and peak[0] <= 2
+
+
+def test_api_key_header(monkeypatch):
+    seen = []
+    with ScriptedServer() as s:
+        monkeypatch.setenv("MY_KEY", "sekrit")
+        c = _client(s, api_key_env="MY_KEY")
+        orig = c._post
+
+        def spy(body):
+            seen.append(c.api_key)
+            return orig(body)
+
+        c._post = spy
+        c.complete(Call(MSG))
+    assert seen == ["sekrit"]
+
+
+@pytest.mark.parametrize("text,xyz", [
+    ('{"x": 1, "y": -2.5, "z": 0.5}', (1, -2.5, 0.5)),
+    ('Sure! ```json\n{"x": 3.0, "y": 0, "z": 1e0}\n``` done', (3, 0, 1)),
+    ('{"waypoint": {"X": 2, "Y": 1, "Z": 0}}', (2, 1, 0)),
+    ('{"waypoint": [4, 5, 6]}', (4, 5, 6)),
+    ("I will move to [5.5, -1, 2] now", (5.5, -1, 2)),
+    ("x=3.5, y = -1.25, z: 0.5", (3.5, -1.25, 0.5)),
+])
+def test_parse_formats(text, xyz):
+    r = parse.parse_waypoint(text)
+    assert r.reason == "ok" and r.xyz == pytest.approx(xyz)
+
+
+@pytest.mark.parametrize("text,reason", [
+    ("", "empty"), (None, "empty"), ("fly forward a bit", "no_waypoint"), ('{"x": 1, "y": 2}', "no_waypoint"),
+    ('{"x": NaN, "y": 0, "z": 0}', "non_finite"), ("[1e9, 0, 0]", "out_of_range"), ("[51, 0, 0]", "out_of_range"),
+])
+def test_parse_rejects(text, reason):
+    r = parse.parse_waypoint(text)
+    assert r.xyz is None and r.reason == reason
+
+
+def test_counters():
+    c = parse.Counters()
+    for reason, phase in [("ok", "propose"), ("no_waypoint", "propose"), ("out_of_range", "refine")]:
+        c.add(reason, phase)
+    assert c.failures() == 2 and c.as_dict()["refine.out_of_range"] == 1

@@ -1,0 +1,201 @@
+"""OpenAIProposer / ReplayProposer against a scripted loopback server, and an end-to-end evaluation."""
+
+import argparse
+import base64
+import json
+
+import numpy as np
+import pytest
+from vlm_server import ScriptedServer, default_reply
+
+from ttsjax import episodes, render
+from ttsjax.evaluate import EvalConfig, evaluate
+from ttsjax.proposers import ProposerUnavailable
+from ttsjax.vlm import cli_args, prompts, store
+from ttsjax.vlm.proposer import OpenAIProposer, ReplayProposer, estimate_cost
+
+FAST = {"timeout": 1.0, "max_retries": 1, "backoff": 0.01, "backoff_max": 0.02}
+
+
+def _obs(ids=("ts-00001", ""), res=8):
+    b = len(ids)
+    rng = np.random.default_rng(0)
+    return {"position": np.array([[10.0, 20.0, 5.0]] * b, np.float32), "yaw": np.full(b, np.pi / 2, np.float32),
+            "depth": rng.uniform(1, 100, (b, 5, res, res)).astype(np.float32), "step": np.arange(b, dtype=np.int32),
+            "hint": np.full(b, 5, np.int32), "instruction": ["find the red fire hydrant"] * b, "episode_id": list(ids)}
+
+
+def _expected(seed, index, obs, b, refine=False):
+    body = json.loads(default_reply({"seed": seed, "messages": [{"content": "x" if not refine else
+                                                                 "reconsider"}]}, index))
+    return prompts.body_to_world([body["x"], body["y"], body["z"]], obs["position"][b], obs["yaw"][b])
+
+
+def test_frames_roundtrip():
+    p, yaw = np.array([1.0, 2.0, 3.0]), 0.7
+    world = prompts.body_to_world([[5.0, 0, 0], [0, 2.0, 1.0]], p, yaw)
+    assert world[0] == pytest.approx(p + [5 * np.cos(yaw), 5 * np.sin(yaw), 0])
+    assert world[1] == pytest.approx(p + [2 * np.sin(yaw), -2 * np.cos(yaw), 1])  # right of the heading
+    assert prompts.world_to_body(world, p, yaw) == pytest.approx(np.array([[5.0, 0, 0], [0, 2, 1]]))
+
+
+def test_batch_propose_and_refine(tmp_path):
+    obs = _obs(("ts-00001", "", "ts-00002"))
+    with ScriptedServer(usage=(90, 10)) as s:
+        prop = OpenAIProposer(s.url, "m", image_source="depth", image_size=16, record=tmp_path / "r.jsonl", **FAST)
+        cands, tok = prop.propose_batch(obs, 3)
+        assert cands.shape == (3, 3, 3) and tok.shape == (3, 3)
+        assert len(s.requests) == 2 and all(r["n"] == 3 for r in s.requests)   # one request per episode
+        user = s.requests[0]["messages"][1]["content"]
+        labels = [p["text"] for p in user if p["type"] == "text"][1:]
+        assert labels == [f"{v} view:" for v in ("front", "left", "right", "rear", "down")]
+        png = base64.b64decode(user[2]["image_url"]["url"].split(",", 1)[1])
+        assert png.startswith(b"\x89PNG") and "Safety notice" in user[0]["text"] and "cruise" in user[0]["text"]
+        for b in (0, 2):
+            seed = prop._seed(obs["episode_id"][b], int(obs["step"][b]), 0, 0)
+            for i in range(3):
+                assert cands[b, i] == pytest.approx(_expected(seed, i, obs, b), abs=1e-4)
+            assert tok[b].sum() == 120
+        assert np.all(cands[1] == obs["position"][1]) and tok[1].sum() == 0   # empty slot skipped
+
+        n0 = len(s.requests)
+        ref, tok2 = prop.refine_batch(obs, cands, 1)
+        new = s.requests[n0:]
+        assert len(new) == 6 and all(r.get("n", 1) == 1 for r in new)
+        plan = prompts.world_to_body(cands[0, 0], obs["position"][0], obs["yaw"][0])
+        quoted = f"An initial plan was to move towards [{plan[0]:.2f}, {plan[1]:.2f}, {plan[2]:.2f}]"
+        assert any(quoted in r["messages"][-1]["content"] for r in new)
+        assert all(r["messages"][-1]["content"].startswith("Wait, let's reconsider.") for r in new)
+        assert np.all(ref[1] == cands[1]) and tok2[0].sum() == 300
+        assert prop.stats()["parse"]["ok"] == 12
+        prop.close()
+    header, recs = store.read_records(tmp_path / "r.jsonl")
+    assert header["image_source"] == "depth" and len(recs) == 8
+
+
+def test_malformed_and_out_of_range_replies_fall_back_and_count():
+    replies = iter(['{"x": 1, "y"', "[999, 0, 0]", '{"x": 2, "y": 0, "z": 0}'] * 10)
+    obs = _obs(("ts-00001",))
+    with ScriptedServer(reply=lambda body, i: next(replies), supports_n=False) as s:
+        prop = OpenAIProposer(s.url, "m", image_source="depth", **FAST)
+        cands, _ = prop.propose_batch(obs, 3)
+        hover = obs["position"][0]
+        assert sum(np.allclose(c, hover) for c in cands[0]) == 2        # hover fallback for the two bad ones
+        ref, _ = prop.refine_batch(obs, cands, 1)
+        st = prop.stats()["parse"]
+        assert st["no_waypoint"] == 2 and st["out_of_range"] == 2 and st["ok"] == 2
+        assert st["refine.ok"] == 1
+        bad = [i for i in range(3) if not np.allclose(ref[0, i], prompts.body_to_world([2, 0, 0], hover,
+                                                                                        obs["yaw"][0]))]
+        assert all(np.array_equal(ref[0, i], cands[0, i]) for i in bad) and len(bad) == 2  # plan kept
+
+
+def test_timeout_counts_request_failed():
+    with ScriptedServer(delay=lambda k: 0.5) as s:
+        prop = OpenAIProposer(s.url, "m", image_source="depth", timeout=0.15, max_retries=1, backoff=0.01)
+        cands, tok = prop.propose_batch(_obs(("ts-00001",)), 2)
+        assert prop.stats()["parse"]["request_failed"] == 2 and tok.sum() == 0
+        assert np.all(cands[0] == _obs()["position"][0])
+
+
+def test_server_gone_raises_unavailable():
+    s = ScriptedServer()
+    prop = OpenAIProposer(s.url, "m", image_source="depth", timeout=0.2, max_retries=2, backoff=0.01,
+                          backoff_max=0.02)
+    obs = _obs(("ts-00001",))
+    prop.propose_batch(obs, 2)
+    s.stop()
+    with pytest.raises(ProposerUnavailable):
+        prop.propose_batch(obs, 2)
+
+
+def test_replay_missing_names_episode(tmp_path):
+    obs = _obs(("ts-00001",))
+    with ScriptedServer() as s:
+        prop = OpenAIProposer(s.url, "m", image_source="depth", record=tmp_path / "r.jsonl.gz", **FAST)
+        a, _ = prop.propose_batch(obs, 2)
+        prop.close()
+    rep = ReplayProposer(tmp_path / "r.jsonl.gz")
+    b, _ = rep.propose_batch(obs, 2)
+    assert np.array_equal(a, b)
+    obs["step"] = obs["step"] + 5
+    with pytest.raises(store.ReplayMissing, match="episode ts-00001, step 5, propose round 0"):
+        rep.propose_batch(obs, 2)
+
+
+@pytest.mark.skipif(not render.available()[0], reason=f"no OpenGL backend: {render.available()[1]}")
+def test_rgb_images_from_the_episode():
+    ep = episodes.load_split("ci_ts")[0]
+    obs = _obs((ep.episode_id,))
+    with ScriptedServer() as s:
+        prop = OpenAIProposer(s.url, "m", image_source="rgb", image_size=32, episodes=[ep], **FAST)
+        prop.propose_batch(obs, 1)
+        url = s.requests[0]["messages"][1]["content"][2]["image_url"]["url"]
+        png = base64.b64decode(url.split(",", 1)[1])
+        assert png[12:16] == b"IHDR" and int.from_bytes(png[16:20], "big") == 32 and png[25] == 2  # 32 px RGB
+        prop.close()
+
+
+class _Spy:
+    """Wraps a host proposer and keeps every candidate array it returns."""
+
+    def __init__(self, inner):
+        self.inner, self.name, self.jax_native, self.log = inner, inner.name, False, []
+
+    def propose_batch(self, obs, n):
+        out = self.inner.propose_batch(obs, n)
+        self.log.append((list(obs["episode_id"]), np.asarray(out[0]).copy(), np.asarray(out[1]).copy()))
+        return out
+
+    def refine_batch(self, obs, cands, r):
+        out = self.inner.refine_batch(obs, cands, r)
+        self.log.append((list(obs["episode_id"]), np.asarray(out[0]).copy(), np.asarray(out[1]).copy()))
+        return out
+
+
+def test_end_to_end_record_then_replay(tmp_path):
+    eps = episodes.load_split("ci_ts")[:2]
+    cfg = EvalConfig(p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=3, batch_size=2)
+    rec = tmp_path / "calls.jsonl"
+    with ScriptedServer(supports_n=False) as s:
+        live = _Spy(OpenAIProposer(s.url, "m", image_size=32, record=rec, **FAST))
+        r1, m1, _ = evaluate(eps, cfg, host_proposer=live)
+        live.inner.close()
+        n_http = len(s.requests)
+    assert n_http > 0 and live.inner.stats()["parse"]["ok"] > 0
+    replay = _Spy(ReplayProposer(rec))
+    r2, m2, _ = evaluate(eps, cfg, host_proposer=replay)
+    replay.inner.close()
+    assert len(live.log) == len(replay.log) > 0
+    for (ida, ca, ta), (idb, cb, tb) in zip(live.log, replay.log):
+        assert ida == idb and np.array_equal(ca, cb) and np.array_equal(ta, tb)
+    for a, b in zip(r1, r2):
+        assert a.episode_id == b.episode_id
+        assert np.array_equal(a.waypoints, b.waypoints) and np.array_equal(a.path, b.path)
+        assert a.tokens == b.tokens > 0 and len(a.waypoints) > 0
+    # the same by call identity, without rebuilding images
+    by_call = _Spy(ReplayProposer(rec, match="call"))
+    evaluate(eps, cfg, host_proposer=by_call)
+    assert all(np.array_equal(x[1], y[1]) for x, y in zip(live.log, by_call.log))
+
+
+def test_estimate_cost():
+    c = estimate_cost(100, par=3, ser=2, mean_decisions=20, tokens_per_call=1000)
+    assert c["calls"] == 100 * 20 * 6 and c["requests"] == 100 * 20 * 4 and c["tokens"] == 12e6
+    assert estimate_cost(100, 3, 2, 20, n_supported=False)["requests"] == 100 * 20 * 6
+
+
+def test_cli_args(tmp_path):
+    p = argparse.ArgumentParser()
+    cli_args.add_vlm_arguments(p)
+    assert cli_args.host_proposer_from_args(p.parse_args([])) is None
+    with ScriptedServer() as s:
+        args = p.parse_args(["--vlm", "openai", "--base-url", s.url, "--model", "m", "--image-source", "depth",
+                             "--max-concurrency", "3", "--timeout", "5"])
+        prop = cli_args.host_proposer_from_args(args, run_dir=tmp_path)
+        assert prop.client.max_concurrency == 3 and prop.writer.path == tmp_path / "vlm_calls.jsonl.gz"
+        prop.close()
+    args = p.parse_args(["--vlm", "replay", "--replay", str(tmp_path / "vlm_calls.jsonl.gz")])
+    assert isinstance(cli_args.host_proposer_from_args(args), ReplayProposer)
+    with pytest.raises(SystemExit):
+        cli_args.host_proposer_from_args(p.parse_args(["--vlm", "openai"]))
