@@ -29,6 +29,8 @@ def main(argv=None):
     ap.add_argument("--eval-every", type=int, default=100)
     ap.add_argument("--out", default=str(ROOT / "scenes" / "models" / "cma"), help="checkpoint folder")
     ap.add_argument("--results", default=str(ROOT / "results" / "cma"), help="loss curve / config folder")
+    ap.add_argument("--fit-score-only", action="store_true",
+                    help="skip training: load the checkpoint and fit the score weights (results/cma/score_fit.json)")
     a = ap.parse_args(argv)
 
     import jax
@@ -44,6 +46,13 @@ def main(argv=None):
     demo_s = time.perf_counter() - t0
     build_s = float(data.get("build_seconds", demo_s))
     mcfg = cma.CMAConfig(vocab_size=len(text.vocabulary()), resolution=dcfg.resolution)
+    if a.fit_score_only:
+        mcfg, params = train.load_checkpoint(a.out)
+        fits = {s: train.fit_score_weights(data, mcfg, params, safety=s, seed=a.seed, log=log)
+                for s in ("paper", "corridor")}
+        Path(a.results).mkdir(parents=True, exist_ok=True)
+        (Path(a.results) / "score_fit.json").write_text(json.dumps(fits, indent=2) + "\n")
+        return 0
     tcfg = train.TrainConfig(seed=a.seed, steps=a.steps, batch_size=a.batch_size, lr=a.lr, eval_every=a.eval_every)
     params, hist = train.train(data, mcfg, tcfg, log=log)
     final = {"train_loss": hist["train_loss"][-1], **hist["val"][-1]}

@@ -74,20 +74,29 @@ def test_batch_propose_and_refine(tmp_path):
 
 
 def test_malformed_and_out_of_range_replies_fall_back_and_count():
-    replies = iter(['{"x": 1, "y"', "[999, 0, 0]", '{"x": 2, "y": 0, "z": 0}'] * 10)
     obs = _obs(("ts-00001",))
-    with ScriptedServer(reply=lambda body, i: next(replies), supports_n=False) as s:
+    base = {}
+
+    def reply(body, i):
+        last = body["messages"][-1]["content"]
+        if isinstance(last, str):  # refinement: the good plan gets a malformed reply, the others a good one
+            return '{"x": 1, "y"' if "[2.00, 0.00, 0.00]" in last else '{"x": 3, "y": 0, "z": 0}'
+        return ['{"x": 1, "y"', "[999, 0, 0]", '{"x": 2, "y": 0, "z": 0}'][body["seed"] - base["seed"]]
+
+    with ScriptedServer(reply=reply, supports_n=False) as s:
         prop = OpenAIProposer(s.url, "m", image_source="depth", **FAST)
+        base["seed"] = prop._seed("ts-00001", 0, 0, 0)
+        pos, yaw = obs["position"][0], obs["yaw"][0]
         cands, _ = prop.propose_batch(obs, 3)
-        hover = obs["position"][0]
-        assert sum(np.allclose(c, hover) for c in cands[0]) == 2        # hover fallback for the two bad ones
+        assert np.array_equal(cands[0, 0], pos) and np.array_equal(cands[0, 1], pos)   # hover fallback
+        assert cands[0, 2] == pytest.approx(prompts.body_to_world([2, 0, 0], pos, yaw), abs=1e-5)
         ref, _ = prop.refine_batch(obs, cands, 1)
+        assert np.array_equal(ref[0, 2], cands[0, 2])                                    # plan under review kept
+        for i in (0, 1):
+            assert ref[0, i] == pytest.approx(prompts.body_to_world([3, 0, 0], pos, yaw), abs=1e-5)
         st = prop.stats()["parse"]
-        assert st["no_waypoint"] == 2 and st["out_of_range"] == 2 and st["ok"] == 2
-        assert st["refine.ok"] == 1
-        bad = [i for i in range(3) if not np.allclose(ref[0, i], prompts.body_to_world([2, 0, 0], hover,
-                                                                                        obs["yaw"][0]))]
-        assert all(np.array_equal(ref[0, i], cands[0, i]) for i in bad) and len(bad) == 2  # plan kept
+        assert st["propose.no_waypoint"] == 1 and st["propose.out_of_range"] == 1 and st["propose.ok"] == 1
+        assert st["refine.ok"] == 2 and st["refine.no_waypoint"] == 1 and st["no_waypoint"] == 2
 
 
 def test_timeout_counts_request_failed():

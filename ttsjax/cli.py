@@ -86,6 +86,9 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from ttsjax.vlm.cli_args import add_vlm_arguments
+
+    add_vlm_arguments(p)
     p.set_defaults(func=cmd_run)
     return p
 
@@ -170,7 +173,16 @@ def cmd_run(args) -> int:
 
     import jax.numpy as jnp
 
-    ev = EV.Evaluator(config)
+    out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    host = None
+    if args.vlm:
+        from ttsjax.vlm.cli_args import host_proposer_from_args
+
+        try:
+            host = host_proposer_from_args(args, run_dir=out)
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            raise CliError(str(e)) from None
+    ev = EV.Evaluator(config, host_proposer=host)
     params = ev.default_params(args.par, args.ser)
     prop = params.proposer
     if args.proposer == "surrogate" and args.reflection == "neutral":
@@ -179,13 +191,13 @@ def cmd_run(args) -> int:
         proposer=prop, max_speed=jnp.float32(args.max_speed), false_stop_prob=jnp.float32(args.false_stop_prob),
         score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
                                    roi=jnp.float32(args.roi)))
-    out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     run_config = {
         "command": "ttsjax run", "splits": splits, "episodes_per_split": args.episodes,
         "episode_ids_hash": _ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
         "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
         "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
         "eval": dataclasses.asdict(config), "proposer_params": _params_dict(prop),
+        "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
         "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
     }
     progress = Progress(len(eps), not args.quiet)
@@ -200,10 +212,22 @@ def cmd_run(args) -> int:
         raise CliError(str(e)) from None
     except KeyboardInterrupt:
         progress.close()
-        print(f"\ninterrupted: finished batches are kept in {out}; continue with --resume", file=sys.stderr)
+        print(f"\ninterrupted: finished episodes are kept in {out}; continue with --resume", file=sys.stderr)
         return 130
+    except P.ProposerUnavailable as e:
+        progress.close()
+        print(f"\nthe proposer is unavailable ({e}); finished episodes are kept in {out}; "
+              "continue with --resume", file=sys.stderr)
+        return 3
+    finally:
+        if host is not None:
+            if hasattr(host, "stats"):
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "vlm_stats.json").write_text(json.dumps(host.stats(), indent=1, default=str))
+            if hasattr(host, "close"):
+                host.close()
     progress.close()
-    label = f"{args.proposer} (Par {args.par}, Ser {args.ser})"
+    label = f"{host.name if host is not None else args.proposer} (Par {args.par}, Ser {args.ser})"
     print(format_table(metrics, splits, label))
     print(f"\n{timing['episodes']} episodes in {timing['wall_s']:.1f} s "
           f"(first decision incl. compile {timing['first_decision_s']:.1f} s); results in {out}/")

@@ -51,9 +51,9 @@ def gl_backend() -> str:
 
 def _unavailable(name: str, cause: BaseException | str) -> RenderUnavailable:
     return RenderUnavailable(
-        f"no OpenGL backend for MuJoCo's renderer (MUJOCO_GL={name!r}): {cause}. Headless machines: install "
-        "Debian's libosmesa6 (apt-get install -y libosmesa6) and set MUJOCO_GL=osmesa, or set MUJOCO_GL=egl "
-        "where a GPU driver with EGL (libegl1) is present.")
+        f"no OpenGL backend for MuJoCo's renderer (MUJOCO_GL={name!r}): {str(cause).rstrip('.')}. "
+        "Headless machines: install Debian's libosmesa6 (apt-get install -y libosmesa6) and set "
+        "MUJOCO_GL=osmesa, or set MUJOCO_GL=egl where a GPU driver with EGL (libegl1) is present.")
 
 
 def _context_class():

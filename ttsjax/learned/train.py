@@ -203,3 +203,86 @@ def load_checkpoint(directory=None):
     template = cma.init_params(cfg, jax.random.PRNGKey(0))
     params = flax.serialization.from_bytes(template, pfile.read_bytes())
     return cfg, params
+
+
+# ------------------------------------------------------------------------------------------ score weights
+
+def fit_score_weights(data: dict, cfg: cma.CMAConfig, params, *, safety: str = "corridor", n_poses: int = 2048,
+                      n_candidates: int = 6, steps: int = 300, lr: float = 0.05, seed: int = 0, log=print) -> dict:
+    """Fit (w_obs, w_tar, w_prog) and alpha of `ttsjax.scoring.score` by a differentiable surrogate of
+    selection: for training poses, draw `n_candidates` proposals from the policy (sampled), take the softmax
+    over the score totals as the selection distribution, and minimise the cross-entropy to the candidate
+    closest to the expert waypoint (goal = the true target, goal_mode "oracle"). Weights = softplus(theta)
+    (their overall scale acts as the inverse temperature), alpha = 1 + softplus(a). Reports the fitted values,
+    the normalised weights, and top-1 accuracy / mean distance to the expert of the argmax pick for the fitted
+    and the paper's (0.5, 0.3, 0.2, alpha 10) settings, on the train poses used and on held-out val poses."""
+    from ttsjax import depth as depth_lib
+    from ttsjax import episodes as episodes_lib
+    from ttsjax import scoring
+    from ttsjax.learned.demos import body_to_world
+
+    eps = episodes_lib.load_split("train")
+    rng = np.random.default_rng(seed)
+    inputs = model_inputs(data)
+    is_val = data["is_val"].astype(bool)
+
+    def prepare(idx, key):
+        b = {k: jnp.asarray(v[idx]) for k, v in inputs.items()}
+        out = cma.CMAPolicy(cfg).apply({"params": params}, b["depth"], b["instruction"], b["hint"],
+                                       b["bearing_body"], b["altitude"], jnp.zeros((len(idx), 3)),
+                                       jnp.zeros(len(idx), jnp.int32))
+        keys = jax.random.split(key, n_candidates)
+        body = jnp.stack([cma.sample(k, *out) for k in keys], 1)                       # (B, C, 3)
+        err = jnp.linalg.norm(body - b["label"][:, None], axis=-1)
+        yaw = jnp.asarray(data["yaw"][idx])
+        pos = jnp.asarray(data["position"][idx])
+        cand = pos[:, None] + body_to_world(body, yaw[:, None])
+        cam_pos, cam_mat = jax.vmap(depth_lib.camera_frames)(pos, yaw)
+        goal = jnp.asarray(np.stack([eps[i].target_position for i in data["episode"][idx]]), jnp.float32)
+        return dict(cand=cand, pos=pos, goal=goal, depth=b["depth"].astype(jnp.float32), cam_pos=cam_pos,
+                    cam_mat=cam_mat, err=err, best=jnp.argmin(err, -1))
+
+    def totals(th, d):
+        w = jax.nn.softplus(th[:3])
+        alpha = 1.0 + jax.nn.softplus(th[3])
+        return scoring.score(d["cand"], d["pos"], d["goal"], d["depth"], weights=w, alpha=alpha, safety=safety,
+                             cam_pos=d["cam_pos"], cam_mat=d["cam_mat"]).total
+
+    def report(total, d):
+        pick = jnp.argmax(total, -1)
+        return {"top1": float(jnp.mean(pick == d["best"])),
+                "picked_err_m": float(jnp.mean(jnp.take_along_axis(d["err"], pick[:, None], 1))),
+                "oracle_err_m": float(jnp.mean(jnp.min(d["err"], -1))),
+                "random_err_m": float(jnp.mean(d["err"]))}
+
+    k_tr, k_va = jax.random.split(jax.random.PRNGKey(seed + 7))
+    tr_pool = np.flatnonzero(~is_val)
+    tr = prepare(np.sort(rng.choice(tr_pool, min(n_poses, len(tr_pool)), replace=False)), k_tr)
+    va = prepare(np.sort(rng.choice(np.flatnonzero(is_val), min(n_poses, int(is_val.sum())), replace=False)), k_va)
+    inv = lambda y: float(np.log(np.expm1(y)))  # noqa: E731
+    th = jnp.asarray([inv(0.5), inv(0.3), inv(0.2), inv(9.0)], jnp.float32)
+    opt = optax.adam(lr)
+    state = opt.init(th)
+
+    def loss(th):
+        return jnp.mean(-jnp.take_along_axis(jax.nn.log_softmax(totals(th, tr), -1), tr["best"][:, None], 1))
+
+    @jax.jit
+    def step(th, state):
+        v, g = jax.value_and_grad(loss)(th)
+        u, state = opt.update(g, state)
+        return optax.apply_updates(th, u), state, v
+
+    l0 = float(loss(th))
+    for s in range(steps):
+        th, state, v = step(th, state)
+    w = np.asarray(jax.nn.softplus(th[:3]))
+    paper = jnp.asarray([inv(0.5), inv(0.3), inv(0.2), inv(9.0)], jnp.float32)
+    res = {"safety": safety, "goal_mode": "oracle", "n_poses": n_poses, "n_candidates": n_candidates,
+           "weights": w.tolist(), "weights_normalised": (w / w.sum()).tolist(),
+           "alpha": float(1.0 + jax.nn.softplus(th[3])), "ce_initial": l0, "ce_final": float(v),
+           "fitted_train": report(totals(th, tr), tr), "fitted_val": report(totals(th, va), va),
+           "paper_train": report(totals(paper, tr), tr), "paper_val": report(totals(paper, va), va)}
+    if log:
+        log(f"score fit ({safety}): {json.dumps(res)}")
+    return res

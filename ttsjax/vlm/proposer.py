@@ -243,8 +243,11 @@ class ReplayProposer(_VLMProposer):
             raise ValueError(f"VLM record {path} has no header line")
         self.path, self.match = path, match
         self.by_call = {self._call_id(r["meta"]): r for r in self.records.values()}
-        super().__init__(header["model"], header["params"],
-                         image_source="none" if match == "call" else header["image_source"],
+        source = "none" if match == "call" else header["image_source"]
+        if source == "rgb" and not render.available()[0]:
+            raise render.RenderUnavailable(f"{path} was recorded with RGB views: replaying it by request needs GL "
+                                           f"({render.available()[1]}); or use match='call'")
+        super().__init__(header["model"], header["params"], image_source=source,
                          image_size=header["image_size"], safety_notice=header["safety_notice"],
                          history=header["history"], seed=header["seed"], cap=header.get("cap", parse.CAP),
                          episodes=episodes, name=name or "replay:" + header["model"])
