@@ -33,13 +33,14 @@ PAPER = {  # NE, SR, OSR, SPL per split (REFERENCE.md)
     "Ours (Par 3, Ser 2)": {"ts": (106.32, 24.96, 47.39, 20.93), "uo": (121.11, 25.76, 43.08, 22.66),
                             "um": (135.58, 6.26, 16.81, 5.26)},
 }
-METHODS = [  # (row label, paper row, proposer, par, ser, safety)
-    ("Random", "Random", "random", 1, 1, "paper"),
-    ("Fixed Action", "Fixed Action", "fixed", 1, 1, "paper"),
-    ("Straight-to-goal (privileged)", None, "straight", 1, 1, "paper"),
-    ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper"),
-    ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper"),
-    ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor"),
+METHODS = [  # (row label, paper row, proposer, par, ser, safety, assistant)
+    ("Random", "Random", "random", 1, 1, "paper", "L1"),
+    ("Fixed Action", "Fixed Action", "fixed", 1, 1, "paper", "L1"),
+    ("Fixed Action, instruction keywords only (no hints)", None, "fixed", 1, 1, "paper", "none"),
+    ("Straight-to-goal (privileged)", None, "straight", 1, 1, "paper", "L1"),
+    ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper", "L1"),
+    ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper", "L1"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor", "L1"),
 ]
 
 
@@ -68,9 +69,9 @@ def main():
     for s in SPLITS:
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     rows, timings = [], {}
-    for label, paper_row, proposer, par, ser, safety in METHODS:
+    for label, paper_row, proposer, par, ser, safety, level in METHODS:
         config = EV.EvalConfig(proposer=proposer, p_max=par, s_max=ser, safety=safety, engine=args.engine,
-                               resolution=args.resolution, batch_size=args.batch_size)
+                               resolution=args.resolution, batch_size=args.batch_size, assistant=level)
         run_config = {"method": label, "eval": dataclasses.asdict(config), "par": par, "ser": ser,
                       "episodes_per_split": args.episodes, "seed": args.seed}
         t0 = time.perf_counter()
@@ -109,7 +110,8 @@ def main():
     (out / "metrics.json").write_text(json.dumps({label: m for label, _, m in rows}, indent=1))
     (out / "config.json").write_text(json.dumps({"command": "python experiments/table1.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety"), m)) for m in METHODS],
+        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant"), m))
+                    for m in METHODS],
         "timings_s": timings}, indent=1))
     print("\n".join(md))
 

@@ -34,7 +34,6 @@ def main(argv=None):
     a = ap.parse_args(argv)
 
     import jax
-    import numpy as np
 
     from ttsjax import text
     from ttsjax.learned import cma, demos, train

@@ -119,6 +119,15 @@ def _obs(data, i):
                        instruction=jnp.asarray(data["instruction"][i], jnp.int32))
 
 
+def _runner(prop, info):
+    @jax.jit
+    def run(keys, obs, params):
+        c, t = jax.vmap(lambda k, o: prop.propose(k, o, info, params))(keys, obs)
+        r, t2 = jax.vmap(lambda k, o, cc: prop.refine(k, o, info, params, cc, 1))(keys, obs, c)
+        return c, t, r, t2
+    return run
+
+
 def test_proposer_jit_vmap_greedy_and_sampling(data, ckpt):
     info = EpisodeInfo(target=jnp.zeros(3), distractors=jnp.zeros((4, 3)), distractor_valid=jnp.zeros(4, bool))
     obs = jax.tree.map(lambda *a: jnp.stack(a), *[_obs(data, i) for i in range(4)])
@@ -126,12 +135,7 @@ def test_proposer_jit_vmap_greedy_and_sampling(data, ckpt):
         prop = CMAProposer(checkpoint_dir=str(ckpt), greedy=greedy)
         params = prop.default_params()
 
-        @jax.jit
-        def run(keys, obs, params):
-            c, t = jax.vmap(lambda k, o: prop.propose(k, o, info, params))(keys, obs)
-            r, t2 = jax.vmap(lambda k, o, cc: prop.refine(k, o, info, params, cc, 1))(keys, obs, c)
-            return c, t, r, t2
-
+        run = _runner(prop, info)
         keys = jax.random.split(jax.random.PRNGKey(0), 4)
         c, t, r, t2 = run(keys, obs, params)
         assert c.shape == (4, 3) and r.shape == (4, 3) and t.shape == (4,) and t.dtype == jnp.int32

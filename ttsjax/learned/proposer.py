@@ -18,7 +18,6 @@ import functools
 import json
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 
 from ttsjax.learned import cma

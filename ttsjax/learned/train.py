@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import time
 from pathlib import Path
 
@@ -274,11 +273,12 @@ def fit_score_weights(data: dict, cfg: cma.CMAConfig, params, *, safety: str = "
         return optax.apply_updates(th, u), state, v
 
     l0 = float(loss(th))
-    for s in range(steps):
+    for _ in range(steps):
         th, state, v = step(th, state)
     w = np.asarray(jax.nn.softplus(th[:3]))
     paper = jnp.asarray([inv(0.5), inv(0.3), inv(0.2), inv(9.0)], jnp.float32)
-    res = {"safety": safety, "goal_mode": "oracle", "n_poses": n_poses, "n_candidates": n_candidates,
+    res = {"safety": safety, "goal_mode": "oracle", "n_poses_train": int(tr["pos"].shape[0]),
+           "n_poses_val": int(va["pos"].shape[0]), "n_candidates": n_candidates,
            "weights": w.tolist(), "weights_normalised": (w / w.sum()).tolist(),
            "alpha": float(1.0 + jax.nn.softplus(th[3])), "ce_initial": l0, "ce_final": float(v),
            "fitted_train": report(totals(th, tr), tr), "fitted_val": report(totals(th, va), va),
