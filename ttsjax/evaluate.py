@@ -155,12 +155,13 @@ class StepLog:
 
 def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
     """Host -> device form of one episode."""
-    target_g = ep.target.geoms("target")
-    parts = [target_g] + [d.geoms("distractor") for d in ep.distractors]
-    owner = np.concatenate([np.full(len(g), i, np.int32) for i, g in enumerate(parts)]
-                           + [np.full(len(maps.load_map(ep.scene).geoms), -1, np.int32)])
+    parts = [ep.target.geoms("target")] + [d.geoms("distractor") for d in ep.distractors]
     geoms = Geoms.concatenate(parts + [maps.load_map(ep.scene).geoms])
-    owner = np.concatenate([owner, np.full(pad_geoms - len(owner), -1, np.int32)])
+    owner = np.full(pad_geoms, -1, np.int32)        # -1: the map (and padding)
+    start = 0
+    for i, g in enumerate(parts):                   # 0: the target, d >= 1: distractor d
+        owner[start:start + len(g)] = i
+        start += len(g)
     dmax = config.max_distractors
     dist = np.zeros((dmax, 3), np.float32)
     dvalid = np.zeros(dmax, bool)
