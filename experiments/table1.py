@@ -1,5 +1,5 @@
-"""Table 1 of the paper, replicated: Random, Fixed Action, Straight-to-goal, the single pass (Par 1, Ser 1) and
-Explore-Refine-Select (Par 3, Ser 2) on ts, uo, um; NE, SR, OSR, SPL with bootstrap 95 % intervals, next to the
+"""Table 1 of the paper, replicated: Random, Fixed Action, Straight-to-goal, CMA (a learned policy trained here,
+docs/learned.md), the single pass (Par 1, Ser 1) and Explore-Refine-Select (Par 3, Ser 2) on ts, uo, um; NE, SR, OSR, SPL with bootstrap 95 % intervals, next to the
 paper's figures. One more row goes past the paper: Par 3, Ser 2 with the candidate-conditioned `corridor`
 safety term. Writes results/table1/: config.json, metrics.json, table.md, table.csv. Each method's run
 folder (results/table1/runs/<method>/, not committed) resumes after an interruption.
@@ -28,6 +28,7 @@ PAPER = {  # NE, SR, OSR, SPL per split (REFERENCE.md)
     "Random": {"ts": (222.20, 0.14, 0.21, 0.07), "uo": (260.14, 0.16, 0.16, 0.16), "um": (202.98, 0.0, 0.0, 0.0)},
     "Fixed Action": {"ts": (188.61, 2.27, 8.16, 1.40), "uo": (212.84, 3.66, 9.54, 2.16),
                      "um": (180.47, 0.52, 2.61, 0.39)},
+    "CMA": {"ts": (135.73, 8.37, 18.72, 7.90), "uo": (155.79, 9.06, 16.06, 8.68), "um": (141.68, 2.30, 10.02, 2.16)},
     "TravelUAV (Par 1, Ser 1)": {"ts": (110.99, 22.94, 44.92, 19.50), "uo": (124.79, 24.48, 41.49, 21.53),
                                  "um": (143.08, 5.32, 15.45, 4.61)},
     "Ours (Par 3, Ser 2)": {"ts": (106.32, 24.96, 47.39, 20.93), "uo": (121.11, 25.76, 43.08, 22.66),
@@ -41,6 +42,9 @@ METHODS = [  # (row label, paper row, proposer, par, ser, safety, assistant)
     ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper", "L1"),
     ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper", "L1"),
     ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor", "L1"),
+    ("CMA (learned here), greedy (Par 1, Ser 1)", "CMA", "cma_greedy", 1, 1, "paper", "L1"),
+    ("CMA, ERS (Par 3, Ser 2), sampled", None, "cma", 3, 2, "paper", "L1"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety", None, "cma", 3, 2, "corridor", "L1"),
 ]
 
 

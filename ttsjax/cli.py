@@ -59,7 +59,8 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--split", default="ci", help="split name(s), comma-separated: ts, uo, um, ci_ts, ..., "
                    "or 'ci' (= ci_ts,ci_uo,ci_um) or 'all' (= ts,uo,um)")
     p.add_argument("--episodes", type=_positive_int, default=None, help="first N episodes of each split")
-    p.add_argument("--proposer", default="surrogate", help="surrogate, random, fixed, straight")
+    p.add_argument("--proposer", default="surrogate",
+                   help="surrogate, random, fixed, straight, cma (sampled), cma_greedy (docs/learned.md)")
     p.add_argument("--par", type=_positive_int, default=3, help="parallel candidates N")
     p.add_argument("--ser", type=_positive_int, default=2, help="serial refinement rounds M (1 = none)")
     p.add_argument("--safety", default="paper", help="paper, corridor, geometric")
@@ -198,6 +199,7 @@ def cmd_run(args) -> int:
         "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
         "eval": dataclasses.asdict(config), "proposer_params": _params_dict(prop),
         "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
+        "checkpoint": _checkpoint_info(ev.proposer),
         "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
     }
     progress = Progress(len(eps), not args.quiet)
@@ -234,6 +236,17 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _checkpoint_info(proposer) -> dict | None:
+    if not hasattr(proposer, "checkpoint_dir"):
+        return None
+    folder = proposer.checkpoint_dir
+    if folder is None:
+        from ttsjax.learned.train import DEFAULT_CHECKPOINT_DIR as folder
+    meta = Path(folder) / "model.json"
+    return {"dir": str(folder), "model": json.loads(meta.read_text()) if meta.exists() else None,
+            "greedy": getattr(proposer, "greedy", None)}
+
+
 def _ids_hash(ids) -> str:
     import hashlib
 
@@ -241,7 +254,8 @@ def _ids_hash(ids) -> str:
 
 
 def _params_dict(params) -> dict | None:
-    if params is None:
+    """Scalar proposer knobs for config.json; a learned proposer's network weights are named by its checkpoint."""
+    if params is None or not dataclasses.is_dataclass(params):
         return None
     return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
 

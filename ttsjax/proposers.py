@@ -330,8 +330,17 @@ class HostProposer(Protocol):
     def refine_batch(self, obs: dict, candidates, round_index: int) -> tuple[Any, Any]: ...
 
 
+def _cma(greedy: bool):
+    def make(**kwargs):
+        from ttsjax.learned.proposer import CMAProposer  # lazy: learned -> assistant -> proposers
+
+        return CMAProposer(greedy=greedy, **kwargs)
+
+    return make
+
+
 PROPOSERS = {"surrogate": SurrogateVLM, "random": RandomProposer, "fixed": FixedActionProposer,
-             "straight": StraightToGoal}
+             "straight": StraightToGoal, "cma": _cma(greedy=False), "cma_greedy": _cma(greedy=True)}
 
 
 def make_proposer(name: str, **kwargs):
