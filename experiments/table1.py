@@ -1,7 +1,8 @@
 """Table 1 of the paper, replicated: Random, Fixed Action, Straight-to-goal, CMA (a learned policy trained here,
-docs/learned.md), the single pass (Par 1, Ser 1) and Explore-Refine-Select (Par 3, Ser 2) on ts, uo, um; NE, SR, OSR, SPL with bootstrap 95 % intervals, next to the
-paper's figures. One more row goes past the paper: Par 3, Ser 2 with the candidate-conditioned `corridor`
-safety term. Writes results/table1/: config.json, metrics.json, table.md, table.csv. Each method's run
+docs/learned.md), the single pass (Par 1, Ser 1) and Explore-Refine-Select (Par 3, Ser 2) on ts, uo, um;
+NE, SR, OSR, SPL with bootstrap 95 % intervals, next to the paper's figures. Rows past the paper: Par 3, Ser 2
+with the candidate-conditioned `corridor` safety term. Writes results/table1/: config.json, metrics.json,
+table.md, table.csv. Each method's run
 folder (results/table1/runs/<method>/, not committed) resumes after an interruption.
 
     python experiments/table1.py                      # full splits (3,005 episodes per method)
