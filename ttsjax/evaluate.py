@@ -321,7 +321,7 @@ class Evaluator:
         obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
         obs_host["instruction"] = [e.instruction if e is not None else "" for e in slot_episodes]
         obs_host["episode_id"] = [e.episode_id if e is not None else "" for e in slot_episodes]
-        goal = eps.target if self.config.goal_mode != "bearing" else eps.bearing
+        goal = jax.vmap(lambda k, e, o: self._goal(jax.random.split(k)[0], e, o))(keys[:, 1], eps, obs)
         decision = pipeline.explore_refine_select_host(
             self.proposer, obs_host, obs, goal, params.score, int(params.par), int(params.ser), self.pipe,
             self._select)
