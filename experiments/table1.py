@@ -21,6 +21,8 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
+import jax.numpy as jnp  # noqa: E402
+
 from ttsjax import episodes as E  # noqa: E402
 from ttsjax import evaluate as EV  # noqa: E402
 
@@ -46,7 +48,21 @@ METHODS = [  # (row label, paper row, proposer, par, ser, safety, assistant)
     ("CMA (learned here), greedy (Par 1, Ser 1)", "CMA", "cma_greedy", 1, 1, "paper", "L1"),
     ("CMA, ERS (Par 3, Ser 2), sampled", None, "cma", 3, 2, "paper", "L1"),
     ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety", None, "cma", 3, 2, "corridor", "L1"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, weights fitted on train", None, "cma", 3, 2, "paper", "L1", "fitted"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, corridor, weights fitted on train", None, "cma", 3, 2, "corridor", "L1",
+     "fitted"),
 ]
+SCORE_FIT = Path("results/cma/score_fit.json")  # written by `python experiments/train_cma.py --fit-score-only`
+
+
+def score_params(ev, method, safety):
+    """The run's score parameters: the paper's, or weights and alpha fitted on train poses (docs/learned.md)."""
+    params = ev.default_params(method[3], method[4])
+    if len(method) < 8:
+        return params
+    fit = json.loads(SCORE_FIT.read_text())[safety]
+    return params.replace(score=params.score.replace(weights=jnp.asarray(fit["weights_normalised"], jnp.float32),
+                                                     alpha=jnp.float32(fit["alpha"])))
 
 
 def slug(label: str) -> str:
@@ -74,13 +90,18 @@ def main():
     for s in SPLITS:
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     rows, timings = [], {}
-    for label, paper_row, proposer, par, ser, safety, level in METHODS:
+    for method in METHODS:
+        label, paper_row, proposer, par, ser, safety, level = method[:7]
         config = EV.EvalConfig(proposer=proposer, p_max=par, s_max=ser, safety=safety, engine=args.engine,
                                resolution=args.resolution, batch_size=args.batch_size, assistant=level)
+        ev = EV.Evaluator(config)
+        params = score_params(ev, method, safety)
         run_config = {"method": label, "eval": dataclasses.asdict(config), "par": par, "ser": ser,
                       "episodes_per_split": args.episodes, "seed": args.seed}
+        if len(method) > 7:
+            run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
-        _, metrics, _ = EV.evaluate(eps, config, par=par, ser=ser, out_dir=out / "runs" / slug(label),
+        _, metrics, _ = EV.evaluate(eps, config, params, out_dir=out / "runs" / slug(label), evaluator=ev,
                                     run_config=run_config, resume=True, seed=args.seed)
         timings[label] = time.perf_counter() - t0
         rows.append((label, paper_row, metrics))
@@ -115,7 +136,7 @@ def main():
     (out / "metrics.json").write_text(json.dumps({label: m for label, _, m in rows}, indent=1))
     (out / "config.json").write_text(json.dumps({"command": "python experiments/table1.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant"), m))
+        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant", "score"), m))
                     for m in METHODS],
         "timings_s": timings}, indent=1))
     print("\n".join(md))
