@@ -101,9 +101,13 @@ def main():
         if len(method) > 7:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
-        _, metrics, _ = EV.evaluate(eps, config, params, out_dir=out / "runs" / slug(label), evaluator=ev,
-                                    run_config=run_config, resume=True, seed=args.seed)
-        timings[label] = time.perf_counter() - t0
+        run_dir = out / "runs" / slug(label)
+        _, metrics, timing = EV.evaluate(eps, config, params, out_dir=run_dir, evaluator=ev,
+                                         run_config=run_config, resume=True, seed=args.seed)
+        timing_file = run_dir / "timing.json"    # a resumed method keeps the wall time of the run that made it
+        if timing["episodes"] == len(eps) or not timing_file.exists():
+            timing_file.write_text(json.dumps({"wall_s": time.perf_counter() - t0, "episodes": timing["episodes"]}))
+        timings[label] = json.loads(timing_file.read_text())["wall_s"]
         rows.append((label, paper_row, metrics))
         print(f"{label}: " + "  ".join(f"{s} SR {metrics[s]['SR']:.1f}" for s in SPLITS if s in metrics)
               + f"  ({timings[label]:.0f} s)", flush=True)
