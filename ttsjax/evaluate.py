@@ -351,7 +351,7 @@ class Evaluator:
         return episode_arrays(ep, slot, dataclasses.replace(self.config, path_bucket=pads[1]), pads[0])
 
     def run(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0, indices: Sequence[int] | None = None,
-            on_decision: Callable[[int, int], None] | None = None, flush_every: int | None = None):
+            on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
         """Fly episodes through `batch_size` slots; a slot whose episode ends takes the next one (continuous
         batching), so a long episode never holds a whole batch. Yields (EpisodeRecords, decisions table)
         every `flush_every` (default batch_size) finished episodes and at the end. `indices` (default
@@ -378,6 +378,7 @@ class Evaluator:
         eps, state = stack(items), stack(states)
         rows: dict[int, list] = {k: [] for k in range(len(episodes))}
         finished: list[int] = []
+        n_finished = 0
         final: dict[int, dict] = {}
         decision = 0
         while any(k is not None for k in slot_of):
@@ -399,6 +400,7 @@ class Evaluator:
                     final[k] = jax.tree.map(lambda a, s=slot: np.asarray(a[s]), jax.device_get(
                         state.replace(uav=None, dist_history=None, key=None)))
                     finished.append(k)
+                    n_finished += 1
                     nxt = queue.pop() if queue else None
                     slot_of[slot] = nxt
                     if nxt is not None:
@@ -409,7 +411,7 @@ class Evaluator:
                     else:
                         eps = eps.replace(real=eps.real.at[slot].set(False))
             if on_decision is not None:
-                on_decision(decision, sum(k is not None for k in slot_of))
+                on_decision(decision, sum(k is not None for k in slot_of), n_finished)
             if len(finished) >= flush_every or (finished and not any(k is not None for k in slot_of)):
                 chunk, finished = finished, []
                 yield self._records([episodes[k] for k in chunk], [final.pop(k) for k in chunk],
@@ -477,19 +479,19 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
     t0 = time.perf_counter()
     first_decision_s = None
 
-    def on_decision(d, active):
+    def on_decision(d, active, finished):
         nonlocal first_decision_s
         if first_decision_s is None:
             first_decision_s = time.perf_counter() - t0
-        if progress:
-            progress(len(all_records), d, active)
+        if progress:  # episodes finished so far, those of an earlier (resumed) run included
+            progress(len(episodes) - len(todo) + finished, d, active)
 
     for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
         all_records += records
         if writer is not None:
             writer.append(records, table)
         if progress:
-            progress(len(all_records), None, None)
+            progress(len(episodes) - len(todo) + len(all_records), None, None)
     wall = time.perf_counter() - t0
     all_records.sort(key=lambda r: index[r.episode_id])
     if writer is not None:
