@@ -137,14 +137,7 @@ class _Builder:
         if not self.rows:
             return sc.Geoms.empty()
         t, p, s, q, c, k = zip(*self.rows, strict=True)
-        return sc.Geoms(
-            type=np.asarray(t, np.int32),
-            pos=np.asarray(p, float),
-            quat=np.asarray(q, float),
-            size=np.asarray(s, float),
-            rgba=np.asarray(c, float),
-            category=np.asarray(k, np.int32),
-        )
+        return sc.Geoms.from_rows(type=t, pos=p, quat=q, size=s, rgba=c, category=k)
 
 
 def street_lines(

@@ -279,15 +279,8 @@ def object_geoms(type_name: str, pos, yaw: float, role: str = "target") -> sc.Ge
         quats.append(_quat_mul(qyaw, _AXIS_QUAT[axis]))
         sizes.append(size)
         rgbas.append(obj.rgba if colour == "main" else _PART_RGBA[colour])
-    n = len(parts)
-    return sc.Geoms(
-        type=np.asarray(types, np.int32),
-        pos=np.asarray(centres, float),
-        quat=np.asarray(quats, float),
-        size=np.asarray(sizes, float),
-        rgba=np.asarray(rgbas, float),
-        category=np.full((n,), sc.CATEGORIES.index(role), np.int32),
-    )
+    return sc.Geoms.from_rows(type=types, pos=centres, quat=quats, size=sizes, rgba=rgbas,
+                              category=[sc.CATEGORIES.index(role)] * len(parts))
 
 
 def object_centre(type_name: str, pos) -> np.ndarray:

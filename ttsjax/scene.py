@@ -101,6 +101,13 @@ class Geoms:
         )
 
     @staticmethod
+    def from_rows(type, pos, quat, size, rgba, category) -> "Geoms":
+        """Geoms from per-geom sequences (lists of numbers or arrays), converted and shaped."""
+        return Geoms(type=np.asarray(type, np.int32).reshape(-1), pos=np.asarray(pos, float).reshape(-1, 3),
+                     quat=np.asarray(quat, float).reshape(-1, 4), size=np.asarray(size, float).reshape(-1, 3),
+                     rgba=np.asarray(rgba, float).reshape(-1, 4), category=np.asarray(category, np.int32).reshape(-1))
+
+    @staticmethod
     def concatenate(parts: Sequence["Geoms"]) -> "Geoms":
         parts = [p for p in parts if len(p)]
         if not parts:
@@ -225,14 +232,7 @@ class Scene:
                 if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v)):
                     raise SceneFormatError(f"{at}: field '{key}' must be a list of {n} numbers, got {v!r}")
                 cols[key].append([float(x) for x in v])
-        geoms = Geoms(
-            type=np.asarray(cols["type"], np.int32).reshape(-1),
-            pos=np.asarray(cols["pos"], float).reshape(-1, 3),
-            quat=np.asarray(cols["quat"], float).reshape(-1, 4),
-            size=np.asarray(cols["size"], float).reshape(-1, 3),
-            rgba=np.asarray(cols["rgba"], float).reshape(-1, 4),
-            category=np.asarray(cols["category"], np.int32).reshape(-1),
-        )
+        geoms = Geoms.from_rows(**cols)
         scene = Scene(name=str(d["name"]), style=str(d["style"]), extent=tuple(float(v) for v in extent),
                       geoms=geoms, source=str(d.get("source", "procedural")))
         scene.validate(where)
