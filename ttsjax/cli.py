@@ -202,6 +202,14 @@ def cmd_run(args) -> int:
         "checkpoint": _checkpoint_info(ev.proposer),
         "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
     }
+    if args.vlm == "openai":
+        from ttsjax.vlm.proposer import estimate_cost
+
+        typical = estimate_cost(len(eps), args.par, args.ser, mean_decisions=20)
+        worst = estimate_cost(len(eps), args.par, args.ser, mean_decisions=args.max_decisions)
+        print(f"estimated cost: {len(eps)} episodes x ~20 decisions (the surrogate's mean; at most "
+              f"{args.max_decisions}): ~{typical['requests']:,.0f} requests, ~{typical['tokens']:,.0f} tokens "
+              f"(at most {worst['requests']:,.0f} requests, {worst['tokens']:,.0f} tokens)", file=sys.stderr)
     progress = Progress(len(eps), not args.quiet)
     from ttsjax.results import ConfigMismatchError
 
