@@ -155,8 +155,6 @@ def cmd_run(args) -> int:
     for s in splits:
         chosen = E.load_split(s)
         eps += chosen[: args.episodes] if args.episodes else chosen
-    if args.par < 1 or args.ser < 1:
-        raise CliError("--par and --ser must be >= 1")
     try:
         config = EV.EvalConfig(
             proposer=args.proposer, p_max=args.par, s_max=args.ser, safety=args.safety, goal_mode=args.goal_mode,

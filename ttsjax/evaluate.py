@@ -134,7 +134,6 @@ class LoopState:
     termination: jax.Array
     stop_index: jax.Array
     stop_position: jax.Array
-    stopped_early: jax.Array
     collision: jax.Array
     tokens: jax.Array
     dist_history: jax.Array
@@ -171,8 +170,7 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
     p = ep.reference_path
     pmax = _bucket(len(p), config.path_bucket)
     ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
-    world_yaw = ep.start_yaw - math.radians(round(episode_bearing(ep)))
-    bearing = np.array([math.cos(world_yaw), math.sin(world_yaw), 0.0], np.float32)
+    bearing = bearing_direction(ep)
     return EpisodeArrays(
         geoms=collision.to_device_geoms(geoms, pad_geoms), owner=jnp.asarray(owner),
         target=jnp.asarray(ep.target_position, jnp.float32), distractors=jnp.asarray(dist),
@@ -180,6 +178,13 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
         start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
         host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True))
+
+
+def bearing_direction(ep: Episode) -> np.ndarray:
+    """(3,) world unit vector of the instruction's bearing: the start yaw turned by the stated angle (degrees,
+    rounded as the instruction prints it; positive = to the right)."""
+    world_yaw = ep.start_yaw - math.radians(round(episode_bearing(ep)))
+    return np.array([math.cos(world_yaw), math.sin(world_yaw), 0.0], np.float32)
 
 
 def _bucket(n: int, step: int) -> int:
@@ -288,7 +293,6 @@ class Evaluator:
         stop_index = jnp.where(first_stop, state.step, state.stop_index)
         stop_position = jnp.where(first_stop, end_pos, state.stop_position)
         success = first_stop & near
-        stopped_early = state.stopped_early | (first_stop & ~near)
         dist = jnp.linalg.norm(end_pos - ep.target)
         w = cfg.no_progress_window
         step = state.step + 1
@@ -298,16 +302,21 @@ class Evaluator:
         term = jnp.where(collided, T_COLLISION, jnp.where(success, T_SUCCESS, jnp.where(
             no_progress, T_NO_PROGRESS, jnp.where(step >= cfg.max_decisions, T_MAX_STEPS, TERM_RUNNING))))
         new = LoopState(uav=uav, step=step, active=term == TERM_RUNNING, termination=term, stop_index=stop_index,
-                        stop_position=stop_position, stopped_early=stopped_early,
+                        stop_position=stop_position,
                         collision=state.collision | collided, tokens=state.tokens + decision.tokens,
                         dist_history=history, key=state.key)
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
+    @staticmethod
+    def _split_keys(state: LoopState):
+        """Per episode: the carried key for the next decision, and keys for this decision and its flight."""
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+        return state.replace(key=keys[:, 0]), keys
+
     def _step_batch(self, eps: EpisodeArrays, state: LoopState, params: EvalParams):
         """One decision for the whole batch (JAX-native proposer): observe, decide, act."""
-        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
-        state = state.replace(key=keys[:, 0])
+        state, keys = self._split_keys(state)
         obs = self._observe(eps, state)
         decision = jax.vmap(self._decide_one, in_axes=(0, 0, 0, None))(keys[:, 1], eps, obs, params)
         new, end_pos, stop = self._act(keys[:, 2], eps, state, obs, decision, params)
@@ -315,8 +324,7 @@ class Evaluator:
                             stop=stop)
 
     def _host_step(self, eps, state, params, slot_episodes):
-        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
-        state = state.replace(key=keys[:, 0])
+        state, keys = self._split_keys(state)
         obs = self._observe_jit(eps, state)
         obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
         obs_host["instruction"] = [e.instruction if e is not None else "" for e in slot_episodes]
@@ -335,7 +343,7 @@ class Evaluator:
         dist0 = jnp.linalg.norm(ep.start.qpos[:3] - ep.target)
         return LoopState(uav=ep.start, step=jnp.int32(0), active=ep.real, termination=jnp.int32(TERM_RUNNING),
                          stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
-                         stopped_early=jnp.bool_(False), collision=jnp.bool_(False), tokens=jnp.int32(0),
+                         collision=jnp.bool_(False), tokens=jnp.int32(0),
                          dist_history=jnp.full(self.config.no_progress_window, dist0, jnp.float32),
                          key=jax.random.fold_in(jax.random.PRNGKey(seed), index))
 

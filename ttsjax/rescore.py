@@ -17,7 +17,8 @@ import pyarrow.parquet as pq
 
 from ttsjax import collision, maps, scoring
 from ttsjax import depth as depth_lib
-from ttsjax.episodes import SPLITS, episode_bearing, load_split
+from ttsjax.episodes import SPLITS, load_split
+from ttsjax.evaluate import _bucket, bearing_direction
 from ttsjax.scene import Geoms
 
 
@@ -64,7 +65,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     n = first["candidates"].shape[1]
     valid = np.arange(n) < par
     pad = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
-    pad = -(-pad // 256) * 256
+    pad = _bucket(pad, 256)
     depth_fn = jax.jit(jax.vmap(depth_lib.make_depth_fn("jax", resolution)))
     frames = jax.jit(jax.vmap(depth_lib.camera_frames))
     select = jax.jit(scoring.select, static_argnames=("safety", "goal_mode"))
@@ -78,8 +79,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
         views = depth_fn(geoms, pos, yaw)
         cam_pos, cam_mat = frames(pos, yaw)
         if goal_mode == "bearing":
-            ang = np.array([e.start_yaw - np.radians(round(episode_bearing(e))) for e in chunk])
-            goal = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
+            goal = np.array([bearing_direction(e) for e in chunk])
         else:
             goal = np.array([e.target_position for e in chunk])
         sel = select(jnp.asarray(first["candidates"][s:s + batch], jnp.float32), pos, jnp.asarray(goal, jnp.float32),
