@@ -155,3 +155,36 @@ def test_rescoring_a_run_reproduces_its_choices_and_counts_changes(run):
     assert progress_only["changed"] == expected
     with pytest.raises(FileNotFoundError):
         rescore.rescore(out / "nope")
+
+
+def test_mixed_configurations_in_one_batch_equal_separate_runs(evaluator):
+    """Per-slot parameters: three configurations interleaved in 4 slots (continuous batching) give each
+    configuration exactly the episodes a run of that configuration alone gives."""
+    eps = episodes.load_split("ci_ts")[:5]
+    base = evaluator.default_params()
+    configs = [base, evaluator.default_params(par=1, ser=1),
+               base.replace(score=base.score.replace(weights=np.array([0.1, 0.1, 0.8], np.float32), alpha=3.0))]
+    items = [(k, c, k) for k in range(len(eps)) for c in range(len(configs))]    # episode-major: mixed slots
+    mixed = {c: [] for c in range(len(configs))}
+    for c, recs, _ in evaluator.run_many(eps, configs, items, flush_every=2):
+        mixed[c] += recs
+    outcomes = set()
+    for c, p in enumerate(configs):
+        alone = [r for recs, _ in evaluator.run(eps, p) for r in recs]
+        got = {r.episode_id: r for r in mixed[c]}
+        assert sorted(got) == sorted(r.episode_id for r in alone)
+        for r in alone:
+            g = got[r.episode_id]
+            assert (g.termination, g.stop_index, g.decisions, g.tokens) == (r.termination, r.stop_index,
+                                                                            r.decisions, r.tokens)
+            np.testing.assert_allclose(g.path, r.path, atol=1e-4)
+            outcomes.add((r.episode_id, r.decisions, round(float(r.path[-1][0]), 3)))
+    assert len(outcomes) > len(eps)   # the configurations really differ
+
+
+def test_run_many_rejects_bad_items(evaluator):
+    eps = episodes.load_split("ci_ts")[:2]
+    with pytest.raises(ValueError, match="out of range"):
+        list(evaluator.run_many(eps, [evaluator.default_params()], [(0, 1, 0)]))
+    with pytest.raises(ValueError, match="0 configurations"):
+        list(evaluator.run_many(eps, [], [(0, 0, 0)]))

@@ -191,6 +191,18 @@ def _bucket(n: int, step: int) -> int:
     return max(step, -(-n // step) * step)
 
 
+def stack_params(params: Sequence[EvalParams]) -> EvalParams:
+    """C parameter sets -> one EvalParams whose leaves have a leading configuration axis (C, ...)."""
+    if not params:
+        raise ValueError("no parameter sets given")
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *params)
+
+
+def take_params(stacked: EvalParams, index) -> EvalParams:
+    """Per-slot parameters: configuration `index` (B,) of a stacked EvalParams -> leaves (B, ...)."""
+    return jax.tree.map(lambda x: x[index], stacked)
+
+
 class Evaluator:
     """Builds the jitted decision step for a static config and runs batches of episodes through it."""
 
@@ -263,16 +275,16 @@ class Evaluator:
 
     def _act(self, keys, eps: EpisodeArrays, state: LoopState, obs, decision, params: EvalParams):
         """Batch: fly (vmap), check every physics step for a collision (`lax.map`, so the culled loop stops
-        per episode), then the stop detector and the termination rules (vmap)."""
+        per episode), then the stop detector and the termination rules (vmap). `params` is per slot: every
+        leaf has the batch's leading axis (`take_params`)."""
         ok = jnp.all(jnp.isfinite(decision.waypoint), axis=-1, keepdims=True)
         waypoint = jnp.where(ok, decision.waypoint, obs.position)      # an unusable answer: hover in place
-        result = jax.vmap(self.fly, in_axes=(0, 0, None, None))(state.uav, waypoint, params.gains, params.max_speed)
+        result = jax.vmap(self.fly)(state.uav, waypoint, params.gains, params.max_speed)
         positions = jnp.concatenate([obs.position[:, None], result.positions], axis=1)
         r = self.quad.body_radius
         hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
                                                  lambda: jnp.int32(-1)), (eps.geoms, positions, state.active))
-        return jax.vmap(self._finish_one, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
-            keys, eps, state, decision, result, positions, hit, params)
+        return jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params)
 
     def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
                     params: EvalParams):
@@ -314,16 +326,22 @@ class Evaluator:
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
         return state.replace(key=keys[:, 0]), keys
 
-    def _step_batch(self, eps: EpisodeArrays, state: LoopState, params: EvalParams):
-        """One decision for the whole batch (JAX-native proposer): observe, decide, act."""
+    def _step_batch(self, eps: EpisodeArrays, state: LoopState, params: EvalParams, slot_config):
+        """One decision for the whole batch (JAX-native proposer): observe, decide, act. `params` is stacked
+        over configurations (`stack_params`) and slot b runs configuration `slot_config[b]`, so one compiled
+        program evaluates any mix of configurations that share the static `EvalConfig`."""
+        params = take_params(params, slot_config)
         state, keys = self._split_keys(state)
         obs = self._observe(eps, state)
-        decision = jax.vmap(self._decide_one, in_axes=(0, 0, 0, None))(keys[:, 1], eps, obs, params)
+        decision = jax.vmap(self._decide_one)(keys[:, 1], eps, obs, params)
         new, end_pos, stop = self._act(keys[:, 2], eps, state, obs, decision, params)
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
 
-    def _host_step(self, eps, state, params, slot_episodes):
+    def _host_step(self, eps, state, params, slot_config, slot_episodes):
+        """One decision with a host proposer: one host call per round for the batch (one configuration)."""
+        one = jax.tree.map(lambda x: x[0], params)
+        params = take_params(params, slot_config)
         state, keys = self._split_keys(state)
         obs = self._observe_jit(eps, state)
         obs_host = {f.name: np.asarray(getattr(obs, f.name)) for f in dataclasses.fields(obs)}
@@ -331,8 +349,7 @@ class Evaluator:
         obs_host["episode_id"] = [e.episode_id if e is not None else "" for e in slot_episodes]
         goal = jax.vmap(lambda k, e, o: self._goal(jax.random.split(k)[0], e, o))(keys[:, 1], eps, obs)
         decision = pipeline.explore_refine_select_host(
-            self.proposer, obs_host, obs, goal, params.score, int(params.par), int(params.ser), self.pipe,
-            self._select)
+            self.proposer, obs_host, obs, goal, one.score, int(one.par), int(one.ser), self.pipe, self._select)
         new, end_pos, stop = self._act_jit(keys[:, 2], eps, state, obs, decision, params)
         return new, StepLog(active=state.active, position=obs.position, decision=decision, end_position=end_pos,
                             stop=stop)
@@ -364,66 +381,97 @@ class Evaluator:
         batching), so a long episode never holds a whole batch. Yields (EpisodeRecords, decisions table)
         every `flush_every` (default batch_size) finished episodes and at the end. `indices` (default
         0..n-1) seed each episode's random stream, so results do not depend on batching or resuming."""
-        episodes = list(episodes)
-        if not episodes:
-            return
         indices = list(range(len(episodes))) if indices is None else list(indices)
+        items = [(k, 0, i) for k, i in enumerate(indices)]
+        for _, records, table in self.run_many(episodes, [params], items, seed, on_decision, flush_every):
+            yield records, table
+
+    def run_many(self, episodes: Sequence[Episode], params: Sequence[EvalParams], items=None, seed: int = 0,
+                 on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
+        """Many configurations in one compiled program: `items` is a sequence of (episode position, config
+        index into `params`, random-stream index); the default is every configuration on every episode,
+        configuration-major, the stream index being the episode position (common random numbers: every
+        configuration sees the same draws). Slots are filled from `items` in order, and each slot runs its
+        own configuration (per-slot parameters). Yields (config index, EpisodeRecords, decisions table) for
+        the items finished since the last yield, every `flush_every` (default batch_size) items."""
+        episodes = list(episodes)
+        params = list(params)
+        if items is None:
+            items = [(k, c, k) for c in range(len(params)) for k in range(len(episodes))]
+        items = [tuple(int(v) for v in it) for it in items]
+        if not items:
+            return
+        for k, c, _ in items:
+            if not (0 <= k < len(episodes) and 0 <= c < len(params)):
+                raise ValueError(f"item (episode {k}, config {c}) is out of range ({len(episodes)} episodes, "
+                                 f"{len(params)} configurations)")
+        if not self.proposer.jax_native and len(params) > 1:
+            raise ValueError("a host proposer runs one configuration at a time; got "
+                             f"{len(params)} parameter sets")
+        stacked = stack_params(params)
         b = self.config.batch_size
         flush_every = flush_every or b
-        pads = self._pads(episodes)
-        queue = list(range(len(episodes)))[::-1]
+        pads = self._pads([episodes[k] for k in sorted({it[0] for it in items})])
+        queue = list(range(len(items)))[::-1]
         slot_of: list[int | None] = [None] * b
-        items, states = [], []
+        slot_config = np.zeros(b, np.int32)
+        slots, states = [], []
         for slot in range(b):
-            k = queue.pop() if queue else None
-            item = self._slot_item(episodes[k if k is not None else 0], slot, pads)
-            if k is None:
+            j = queue.pop() if queue else None
+            k, c, rng = items[j] if j is not None else (items[0][0], 0, 0)
+            item = self._slot_item(episodes[k], slot, pads)
+            if j is None:
                 item = item.replace(real=jnp.bool_(False))
-            slot_of[slot] = k
-            items.append(item)
-            states.append(self._init_one(item, seed, indices[k] if k is not None else 0))
+            slot_of[slot] = j
+            slot_config[slot] = c
+            slots.append(item)
+            states.append(self._init_one(item, seed, rng))
         stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-        eps, state = stack(items), stack(states)
-        rows: dict[int, list] = {k: [] for k in range(len(episodes))}
+        eps, state = stack(slots), stack(states)
+        rows: dict[int, list] = {j: [] for j in range(len(items))}
         finished: list[int] = []
         n_finished = 0
         final: dict[int, dict] = {}
         decision = 0
-        while any(k is not None for k in slot_of):
+        while any(j is not None for j in slot_of):
             if self.proposer.jax_native:
-                state, log = self._step(eps, state, params)
+                state, log = self._step(eps, state, stacked, slot_config)
             else:
-                state, log = self._host_step(eps, state, params,
-                                             [episodes[k] if k is not None else None for k in slot_of])
+                state, log = self._host_step(eps, state, stacked, slot_config,
+                                             [episodes[items[j][0]] if j is not None else None for j in slot_of])
             log = jax.device_get(log)
             decision += 1
             done_now = ~np.asarray(state.active)
             term = np.asarray(state.termination)
-            for slot, k in enumerate(slot_of):
-                if k is None:
+            for slot, j in enumerate(slot_of):
+                if j is None:
                     continue
                 if log.active[slot]:
-                    rows[k].append(jax.tree.map(lambda a, s=slot: a[s], log))
+                    rows[j].append(jax.tree.map(lambda a, s=slot: a[s], log))
                 if done_now[slot] and term[slot] != TERM_RUNNING:
-                    final[k] = jax.tree.map(lambda a, s=slot: np.asarray(a[s]), jax.device_get(
+                    final[j] = jax.tree.map(lambda a, s=slot: np.asarray(a[s]), jax.device_get(
                         state.replace(uav=None, dist_history=None, key=None)))
-                    finished.append(k)
+                    finished.append(j)
                     n_finished += 1
                     nxt = queue.pop() if queue else None
                     slot_of[slot] = nxt
                     if nxt is not None:
-                        item = self._slot_item(episodes[nxt], slot, pads)
+                        k, c, rng = items[nxt]
+                        slot_config[slot] = c
+                        item = self._slot_item(episodes[k], slot, pads)
                         eps = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), eps, item)
                         state = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), state,
-                                             self._init_one(item, seed, indices[nxt]))
+                                             self._init_one(item, seed, rng))
                     else:
                         eps = eps.replace(real=eps.real.at[slot].set(False))
             if on_decision is not None:
-                on_decision(decision, sum(k is not None for k in slot_of), n_finished)
-            if len(finished) >= flush_every or (finished and not any(k is not None for k in slot_of)):
+                on_decision(decision, sum(j is not None for j in slot_of), n_finished)
+            if len(finished) >= flush_every or (finished and not any(j is not None for j in slot_of)):
                 chunk, finished = finished, []
-                yield self._records([episodes[k] for k in chunk], [final.pop(k) for k in chunk],
-                                    [rows.pop(k) for k in chunk])
+                for c in sorted({items[j][1] for j in chunk}):
+                    mine = [j for j in chunk if items[j][1] == c]
+                    yield c, *self._records([episodes[items[j][0]] for j in mine], [final.pop(j) for j in mine],
+                                            [rows.pop(j) for j in mine])
 
     def run_batch(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0):
         """All episodes at once (at most batch_size of them). Returns (EpisodeRecords, decisions table)."""
