@@ -204,18 +204,16 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
     if weights.shape[-1:] != (3,):
         raise ValueError(f"weights must have shape (..., 3) = (w_obs, w_tar, w_prog), got {weights.shape}")
 
-    finite = jnp.all(jnp.isfinite(candidates), -1) & jnp.all(jnp.isfinite(position), -1)[..., None]
+    length, finite = step_length(candidates, position)
     cand = jnp.where(finite[..., None], candidates, 0.0)
     pos = jnp.where(jnp.isfinite(position), position, 0.0)
     v_cand = jnp.where(finite[..., None], cand - pos[..., None, :], 0.0)
-    length = _safe_norm(v_cand)
     v_tar = goal if goal_mode == "bearing" else goal - pos
     v_tar = jnp.where(jnp.all(jnp.isfinite(v_tar), -1, keepdims=True), v_tar, 0.0)
     tar_len = _safe_norm(v_tar)
     cos = jnp.sum(v_cand * v_tar[..., None, :], -1) / jnp.maximum(length * tar_len[..., None], _EPS)
     usable = (length > _EPS) & (tar_len[..., None] > _EPS)
     alignment = jnp.where(usable, (jnp.clip(cos, -1.0, 1.0) + 1) / 2, 0.5)
-    progress = jnp.tanh(length / jnp.maximum(alpha, _EPS)[..., None])
 
     n = candidates.shape[-2]
     if safety == "paper":
@@ -249,14 +247,37 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
     clearance = jnp.where(jnp.isnan(clearance), 0.0, clearance)
     safety_term = jnp.log1p(jnp.clip(clearance, 0.0, max_depth))
 
-    w = weights[..., None, :]
-    total = w[..., 0] * safety_term + w[..., 1] * alignment + w[..., 2] * progress
-    shape = jnp.broadcast_shapes(total.shape, finite.shape)
+    total, progress = combine(safety_term, alignment, length, finite, weights, alpha)
+    shape = total.shape
     finite = jnp.broadcast_to(finite, shape)
     zero = lambda x: jnp.where(finite, jnp.broadcast_to(x, shape), 0.0)  # noqa: E731
-    total = jnp.where(finite & jnp.isfinite(total), jnp.broadcast_to(total, shape), INVALID_SCORE)
     return ScoreTerms(total=total, safety=zero(safety_term), alignment=zero(alignment),
                       progress=zero(progress), clearance=zero(clearance))
+
+
+def step_length(candidates, position):
+    """||c - p|| `(..., N)` and whether candidate and position are finite `(..., N)` (length 0 where not)."""
+    candidates = jnp.asarray(candidates, jnp.float32)
+    position = jnp.asarray(position, jnp.float32)
+    finite = jnp.all(jnp.isfinite(candidates), -1) & jnp.all(jnp.isfinite(position), -1)[..., None]
+    cand = jnp.where(finite[..., None], candidates, 0.0)
+    pos = jnp.where(jnp.isfinite(position), position, 0.0)
+    return _safe_norm(jnp.where(finite[..., None], cand - pos[..., None, :], 0.0)), finite
+
+
+def combine(safety_term, alignment, length, finite, weights, alpha):
+    """The weighted total `(..., N)` from the weight-free terms, and S_prog: what `score` does after the
+    terms. Re-weighting recorded terms under other weights or alpha through this function gives the choice
+    `select` would make (the same arithmetic), without recomputing any clearance."""
+    weights = jnp.asarray(weights, jnp.float32)
+    alpha = jnp.asarray(alpha, jnp.float32)
+    progress = jnp.tanh(length / jnp.maximum(alpha, _EPS)[..., None])
+    w = weights[..., None, :]
+    total = w[..., 0] * safety_term + w[..., 1] * alignment + w[..., 2] * progress
+    shape = jnp.broadcast_shapes(total.shape, jnp.shape(finite))
+    finite = jnp.broadcast_to(finite, shape)
+    total = jnp.where(finite & jnp.isfinite(total), jnp.broadcast_to(total, shape), INVALID_SCORE)
+    return total, progress
 
 
 def _safe_norm(v):

@@ -1,0 +1,58 @@
+"""Score grids with shared trajectories: each configuration's records equal a run of it alone."""
+
+import numpy as np
+import pytest
+
+from ttsjax import episodes, grid
+from ttsjax import evaluate as EV
+
+CONFIG = EV.EvalConfig(proposer="surrogate", p_max=3, s_max=2, engine="rigid", resolution=8, max_decisions=12,
+                       batch_size=4, decision_time=3.0, safety="corridor")
+WEIGHTS = np.array([[0.5, 0.3, 0.2], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.2, 0.3, 0.5],
+                    [0.5, 0.3, 0.2]], np.float32)
+ALPHA = np.array([10.0, 10.0, 2.0, 10.0, 40.0, 1.0], np.float32)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    ev = EV.Evaluator(CONFIG)
+    eps = episodes.load_split("ci_ts")[:6]
+    result = grid.ScoreGrid(ev).run(eps, ev.default_params(), WEIGHTS, ALPHA, seed=3)
+    return ev, eps, result
+
+
+def test_each_configuration_equals_its_own_run(setup):
+    ev, eps, result = setup
+    base = ev.default_params()
+    seen = set()
+    for c in range(len(WEIGHTS)):
+        params = base.replace(score=base.score.replace(weights=WEIGHTS[c], alpha=ALPHA[c]))
+        alone = {r.episode_id: r for recs, _ in ev.run(eps, params, seed=3) for r in recs}
+        assert [r.episode_id for r in result.records[c]] == [e.episode_id for e in eps]
+        for r in result.records[c]:
+            a = alone[r.episode_id]
+            assert (r.termination, r.stop_index, r.decisions, r.tokens, r.collision) == \
+                   (a.termination, a.stop_index, a.decisions, a.tokens, a.collision)
+            np.testing.assert_allclose(r.path, a.path, atol=1e-4)
+            np.testing.assert_allclose(r.waypoints, a.waypoints, atol=1e-5)
+            seen.add((r.episode_id, r.decisions, tuple(np.round(r.path[-1], 2))))
+    assert len(seen) > len(eps)                      # the configurations really lead to different flights
+
+
+def test_shared_prefixes_save_work_and_counts_are_consistent(setup):
+    _, eps, result = setup
+    assert result.naive_decisions == sum(r.decisions for rs in result.records for r in rs)
+    # configurations 0 and 5 differ only in alpha; 0 is listed twice in effect at the root: sharing must help
+    assert len(eps) <= result.node_decisions < result.naive_decisions
+    assert result.flights >= result.node_decisions
+
+
+def test_bad_grids_are_rejected(setup):
+    ev, eps, _ = setup
+    g = grid.ScoreGrid(ev)
+    with pytest.raises(ValueError, match="weights must be"):
+        g.run(eps, ev.default_params(), np.ones((2, 2)), np.ones(2))
+    with pytest.raises(ValueError, match="alpha finite and > 0"):
+        g.run(eps, ev.default_params(), np.ones((2, 3)), np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match="alpha finite"):
+        g.run(eps, ev.default_params(), np.full((1, 3), np.nan), np.ones(1))
