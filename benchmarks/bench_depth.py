@@ -119,7 +119,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--res", type=int, default=32)
     ap.add_argument("--chunk", type=int, default=64)
-    ap.add_argument("--tiles", type=int, default=4)
+    ap.add_argument("--tiles", type=int, default=None, help="tiles per side (default: resolution // 8, at most 4)")
     ap.add_argument("--slots", type=int, default=4)
     ap.add_argument("--batches", type=int, nargs="+", default=[64, 256])
     ap.add_argument("--out", default=str(ROOT / "results/bench/depth.json"))

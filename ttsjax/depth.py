@@ -220,7 +220,8 @@ def _tile_pass(geoms: DeviceGeoms, idx, keep, origin, rays_tiled, cam, edges, sl
 
 
 def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: float = 100.0,
-               fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int = 4, slots: int = 4):
+               fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int | None = None,
+               slots: int = 4):
     """(5, H, W) depth (metres) of one episode; see the module docstring for the exact culling.
 
     Static config: `chunk` candidates per view per pass (M), `tiles` per image side, `slots` geoms per tile
@@ -228,6 +229,8 @@ def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: fl
     pos = jnp.asarray(pos, jnp.float32)
     _, mat = camera_frames(pos, jnp.asarray(yaw, jnp.float32))
     rays = world_rays(pos, yaw, resolution, fovy_deg).astype(jnp.float32)  # (5, N, 3)
+    if tiles is None:  # tiles of at least 8 x 8 pixels, at most 4 per side (measured best at 16^2 and 32^2)
+        tiles = max(1, min(4, resolution // 8))
     tiles = _tiling(resolution, tiles) if cull else 1
     side = resolution // tiles
     # pixels grouped by tile: (5, T, S, T, S, 3) -> (5, T*T, S*S, 3)
@@ -250,10 +253,19 @@ def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: fl
         tol = geoms.radius[:, None] * math.sqrt(1 + tan * tan) + 1e-3 * (1 + dist[:, None])
         inside = (vf * tan - jnp.abs(vr) >= -tol) & (vf * tan - jnp.abs(vu) >= -tol)
         keep = inside & (lower < max_depth)[:, None] & geoms.valid[:, None]
+        # Per view: its kept geoms by lower bound, then the rest. One sort for all views (sorting is the
+        # costly part on CPU at low resolution), then a stable partition per view by a scatter.
+        glob = jnp.argsort(jnp.where(geoms.valid, lower, jnp.inf))  # (G,)
+        keep_s = keep[glob].T  # (5, G) in global order
+        rank = jnp.cumsum(keep_s, axis=1) - 1
+        count = rank[:, -1:] + 1
+        slot = jnp.where(keep_s, rank, count + jnp.arange(g) - rank - 1)  # a permutation of 0..G-1 per view
+        order = jnp.zeros((5, g), jnp.int32).at[jnp.arange(5)[:, None], slot].set(
+            jnp.broadcast_to(glob.astype(jnp.int32), (5, g)))
         key = jnp.where(keep, lower[:, None], jnp.inf).T  # (5, G)
     else:
         key = jnp.broadcast_to(jnp.where(geoms.valid, -jnp.inf, jnp.inf), (5, g))
-    order = jnp.argsort(key, axis=-1)
+        order = jnp.argsort(key, axis=-1)
     pad = n_chunks * k - g
     if pad:
         order = jnp.concatenate([order, jnp.broadcast_to(order[:, -1:], (5, pad))], axis=-1)
@@ -373,7 +385,7 @@ class DepthHost:
 
 
 def make_depth_fn(backend: str = "jax", resolution: int = 32, max_depth: float = 100.0,
-                  fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int = 4,
+                  fovy_deg: float = 90.0, chunk: int = 64, cull: bool = True, tiles: int | None = None,
                   slots: int = 4, host: DepthHost | None = None) -> Callable:
     """A single-episode depth function `(geometry, pos (3,), yaw ()) -> (5, H, W)` float32 metres.
 

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ttsjax import metrics as M
 from ttsjax import scoring
@@ -83,13 +84,38 @@ class ScoreGrid:
     """Evaluates a grid of score weights x alpha over episodes with the evaluator's static config, sharing
     every trajectory prefix the configurations have in common. Needs a JAX-native proposer."""
 
-    def __init__(self, evaluator: Evaluator):
+    def __init__(self, evaluator: Evaluator, devices: int | None = None):
+        """devices: how many local devices share each batch (default: all; on a CPU start Python with
+        XLA_FLAGS=--xla_force_host_platform_device_count=N to get N host devices, one thread each). The batch
+        size must be a multiple of it. Results do not depend on it."""
         if not evaluator.proposer.jax_native:
             raise ValueError("ScoreGrid needs a JAX-native proposer (a host proposer is called once per "
                              "decision; run its configurations with Evaluator.run_many)")
         self.ev = evaluator
-        self._decide = jax.jit(self._decide_batch)
-        self._act = jax.jit(self._act_batch)
+        n = jax.local_device_count() if devices is None else devices
+        if not 1 <= n <= jax.local_device_count():
+            raise ValueError(f"devices={devices}: {jax.local_device_count()} local devices")
+        if evaluator.config.batch_size % n:
+            raise ValueError(f"batch_size {evaluator.config.batch_size} is not a multiple of {n} devices")
+        if evaluator.config.depth_backend != "jax" and n > 1:
+            raise ValueError("the host depth backend runs on one device: pass devices=1")
+        self.devices = n
+        if n == 1:
+            self.mesh = None
+            self._decide = jax.jit(self._decide_batch)
+            self._act = jax.jit(self._act_batch)
+        else:  # each device runs its slice of the batch (depth and collision loops are per-device threads)
+            self.mesh = Mesh(np.array(jax.local_devices()[:n]), ("d",))
+            d, r = PartitionSpec("d"), PartitionSpec()
+            self._decide = jax.jit(jax.shard_map(self._decide_batch, mesh=self.mesh, in_specs=(r, d, d, r, r, r),
+                                                 out_specs=d, check_vma=False))
+            self._act = jax.jit(jax.shard_map(self._act_batch, mesh=self.mesh, in_specs=(r, d, d, d, d, d, d, r),
+                                              out_specs=d, check_vma=False))
+
+    def _replicate(self, tree):
+        if self.mesh is None:
+            return jax.device_put(tree)
+        return jax.device_put(tree, NamedSharding(self.mesh, PartitionSpec()))
 
     @staticmethod
     def _per_slot(params: EvalParams, b: int) -> EvalParams:
@@ -152,51 +178,63 @@ class ScoreGrid:
         configs = {i: np.arange(n_cfg) for i in range(n_eps)}     # open nodes -> their configurations
         open_nodes = list(range(n_eps))
         leaf = np.full((n_cfg, n_eps), -1, np.int64)
-        w_dev, a_dev, base = jnp.asarray(weights), jnp.asarray(alpha), jax.device_put(base)
-        node_decisions = flights = finished = 0
-        while open_nodes:
-            batch, open_nodes = open_nodes[:b], open_nodes[b:]
-            ids = np.array(batch + [batch[0]] * (b - len(batch)))
-            state = states.get(ids)
-            state = state.replace(active=state.active & (np.arange(b) < len(batch)))
-            ep_idx = np.asarray([node_ep[i] for i in ids], np.int32)
-            new_state, keys, pos, final, choice, tokens = jax.device_get(
-                self._decide(pool, ep_idx, state, base, w_dev, a_dev))
-            node_decisions += len(batch)
-            kids = []                                               # (batch row, candidate, configurations)
-            for row, node in enumerate(batch):
-                mine = configs.pop(node)
-                picks = choice[row, mine]
-                for j in np.unique(picks):
-                    kids.append((row, int(j), mine[picks == j]))
-            for start in range(0, len(kids), b):
-                chunk = kids[start:start + b]
-                rows = np.array([k[0] for k in chunk] + [chunk[0][0]] * (b - len(chunk)))
-                cand = np.array([k[1] for k in chunk] + [chunk[0][1]] * (b - len(chunk)))
-                st = jax.tree.map(lambda a, r=rows: a[r], new_state)
-                st = st.replace(active=st.active & (np.arange(b) < len(chunk)))
-                wp = final[rows, cand]
-                out, end, _ = jax.device_get(self._act(pool, ep_idx[rows], st, keys[rows], pos[rows], wp,
-                                                       tokens[rows], base))
-                flights += len(chunk)
-                new_ids = states.add(jax.tree.map(lambda a, n=len(chunk): a[:n], out))
-                for i, (row, _, cfgs) in enumerate(chunk):
-                    node = int(new_ids[i])
-                    node_ep.append(ep_idx[row])
-                    parent.append(batch[row])
-                    waypoint.append(wp[i])
-                    end_pos.append(end[i])
-                    if out.active[i]:
-                        configs[node] = cfgs
-                        open_nodes.append(node)
-                    else:
-                        leaf[cfgs, ep_idx[row]] = node
-                        finished += len(cfgs)
+        pool, w_dev, a_dev, base = self._replicate((pool, jnp.asarray(weights), jnp.asarray(alpha), base))
+        flights = None                          # waypoints to fly: rows of the decided state and the choice
+        flight_meta: list[tuple[int, int, np.ndarray]] = []       # (episode, parent node, configurations)
+        pending: list[int] = []
+        node_decisions = n_flights = finished = 0
+        while open_nodes or pending:
+            if open_nodes and len(pending) < b:
+                batch, open_nodes = open_nodes[:b], open_nodes[b:]
+                ids = np.array(batch + [batch[0]] * (b - len(batch)))
+                state = states.get(ids)
+                state = state.replace(active=state.active & (np.arange(b) < len(batch)))
+                ep_idx = np.asarray([node_ep[i] for i in ids], np.int32)
+                new_state, keys, pos, final, choice, tokens = jax.device_get(
+                    self._decide(pool, ep_idx, state, base, w_dev, a_dev))
+                node_decisions += len(batch)
+                rows, cands = [], []
+                for row, node in enumerate(batch):
+                    mine = configs.pop(node)
+                    picks = choice[row, mine]
+                    for j in np.unique(picks):
+                        rows.append(row)
+                        cands.append(int(j))
+                        flight_meta.append((int(ep_idx[row]), node, mine[picks == j]))
+                rows, cands = np.array(rows), np.array(cands)
+                kid = {"state": jax.tree.map(lambda a, r=rows: a[r], new_state), "key": keys[rows],
+                       "position": pos[rows], "waypoint": final[rows, cands], "tokens": tokens[rows]}
+                if flights is None:
+                    flights = _Arena(jax.tree.map(lambda a: a[0], kid))
+                pending += flights.add(kid).tolist()
+                continue
+            chunk, pending = pending[:b], pending[b:]
+            ids = np.array(chunk + [chunk[0]] * (b - len(chunk)))
+            f = flights.get(ids)
+            st = f["state"].replace(active=f["state"].active & (np.arange(b) < len(chunk)))
+            ep_idx = np.asarray([flight_meta[i][0] for i in ids], np.int32)
+            out, end, _ = jax.device_get(self._act(pool, ep_idx, st, f["key"], f["position"], f["waypoint"],
+                                                   f["tokens"], base))
+            n_flights += len(chunk)
+            new_ids = states.add(jax.tree.map(lambda a, n=len(chunk): a[:n], out))
+            for i, fid in enumerate(chunk):
+                e, par_node, cfgs = flight_meta[fid]
+                node = int(new_ids[i])
+                node_ep.append(e)
+                parent.append(par_node)
+                waypoint.append(f["waypoint"][i])
+                end_pos.append(end[i])
+                if out.active[i]:
+                    configs[node] = cfgs
+                    open_nodes.append(node)
+                else:
+                    leaf[cfgs, e] = node
+                    finished += len(cfgs)
             if progress is not None:
-                progress(node_decisions, len(open_nodes), finished)
+                progress(node_decisions, len(open_nodes) + len(pending), finished)
         records = self._records(episodes, leaf, states, parent, waypoint, end_pos)
         naive = int(sum(r.decisions for rs in records for r in rs))
-        return GridResult(records, node_decisions, naive, flights, time.perf_counter() - t0)
+        return GridResult(records, node_decisions, naive, n_flights, time.perf_counter() - t0)
 
     @staticmethod
     def _records(episodes, leaf, states, parent, waypoint, end_pos):
