@@ -56,3 +56,36 @@ def test_bad_grids_are_rejected(setup):
         g.run(eps, ev.default_params(), np.ones((2, 3)), np.array([1.0, 0.0]))
     with pytest.raises(ValueError, match="alpha finite"):
         g.run(eps, ev.default_params(), np.full((1, 3), np.nan), np.ones(1))
+
+
+SHARDED = r"""
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import json, sys
+import numpy as np
+from ttsjax import episodes, grid
+from ttsjax import evaluate as EV
+sys.path.insert(0, os.path.dirname(sys.argv[1]))
+import test_grid as T
+ev = EV.Evaluator(T.CONFIG)
+eps = episodes.load_split("ci_ts")[:4]
+out = {}
+for n in (1, 2):
+    r = grid.ScoreGrid(ev, devices=n).run(eps, ev.default_params(), T.WEIGHTS, T.ALPHA, seed=3)
+    out[n] = [[(x.termination, x.decisions, x.path[-1].round(3).tolist()) for x in rs] for rs in r.records]
+print(json.dumps({"same": out[1] == out[2], "n": len(out[1])}))
+"""
+
+
+def test_splitting_batches_over_two_host_devices_gives_the_same_records(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED)
+    res = subprocess.run([sys.executable, str(script), str(Path(__file__))], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert json.loads(res.stdout.strip().splitlines()[-1]) == {"same": True, "n": len(WEIGHTS)}
