@@ -1,4 +1,5 @@
-"""`ttsjax` command line: `ttsjax run` (the evaluator) and `ttsjax scene ...` (look at the world).
+"""`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
+`ttsjax rescore` and `ttsjax scene ...` (look at the world).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
 surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
@@ -114,13 +115,16 @@ class Progress:
     def __init__(self, total: int, enabled: bool):
         self.total, self.enabled, self.t0 = total, enabled and total > 0, time.perf_counter()
 
-    def __call__(self, done: int, decision, active):
-        if not self.enabled:
-            return
+    def text(self, done: int, decision, active) -> str:
         frac = done / self.total
         bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
         extra = f" decision {decision:3d}, {active} flying" if decision is not None else ""
-        sys.stderr.write(f"\r[{bar}] {done}/{self.total} episodes{extra}  {time.perf_counter() - self.t0:6.1f}s ")
+        return f"[{bar}] {done}/{self.total} episodes{extra}  {time.perf_counter() - self.t0:6.1f}s "
+
+    def __call__(self, done: int, decision, active):
+        if not self.enabled:
+            return
+        sys.stderr.write("\r" + self.text(done, decision, active))
         sys.stderr.flush()
 
     def close(self):
@@ -146,31 +150,18 @@ def format_table(metrics: dict, splits, label: str) -> str:
 
 def cmd_run(args) -> int:
     _setup_jax()
-    from ttsjax import episodes as E
     from ttsjax import evaluate as EV
     from ttsjax import proposers as P
+    from ttsjax import sweep as S  # the options -> EvalConfig / EvalParams / config.json, shared with `sweep`
 
-    splits = _resolve_splits(args.split)
-    eps = []
-    for s in splits:
-        chosen = E.load_split(s)
-        eps += chosen[: args.episodes] if args.episodes else chosen
+    splits, eps = S.load_episodes(args)
     try:
-        config = EV.EvalConfig(
-            proposer=args.proposer, p_max=args.par, s_max=args.ser, safety=args.safety, goal_mode=args.goal_mode,
-            assistant=args.assistant, safety_notice=not args.no_safety_notice, depth_backend=args.depth_backend,
-            resolution=args.resolution, engine=args.engine, decision_time=args.decision_time,
-            max_decisions=args.max_decisions, batch_size=min(args.batch_size, len(eps)))
+        config = S.eval_config(args, len(eps))
     except (ValueError, KeyError) as e:
         raise CliError(str(e)) from None
-    if not (0 < args.roi <= 1):
-        raise CliError(f"--roi must be in (0, 1], got {args.roi}")
-    if args.alpha <= 0 or args.max_speed <= 0 or args.decision_time <= 0:
-        raise CliError("--alpha, --max-speed and --decision-time must be positive")
-    if not (0 <= args.false_stop_prob <= 1):
-        raise CliError("--false-stop-prob must be in [0, 1]")
-
-    import jax.numpy as jnp
+    problems = S.value_problems(args)
+    if problems:
+        raise CliError(problems[0])
 
     out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     host = None
@@ -182,24 +173,8 @@ def cmd_run(args) -> int:
         except (ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e)) from None
     ev = EV.Evaluator(config, host_proposer=host)
-    params = ev.default_params(args.par, args.ser)
-    prop = params.proposer
-    if args.proposer == "surrogate" and args.reflection == "neutral":
-        prop = prop.replace(**P.REFLECTION_NEUTRAL)
-    params = params.replace(
-        proposer=prop, max_speed=jnp.float32(args.max_speed), false_stop_prob=jnp.float32(args.false_stop_prob),
-        score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
-                                   roi=jnp.float32(args.roi)))
-    run_config = {
-        "command": "ttsjax run", "splits": splits, "episodes_per_split": args.episodes,
-        "episode_ids_hash": _ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
-        "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
-        "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
-        "eval": dataclasses.asdict(config), "proposer_params": _params_dict(prop),
-        "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
-        "checkpoint": _checkpoint_info(ev.proposer),
-        "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
-    }
+    params = S.eval_params(ev, args)
+    run_config = S.run_config(args, splits, eps, config, ev, host, params, out)
     if args.vlm == "openai":
         from ttsjax.vlm.proposer import estimate_cost
 
@@ -228,12 +203,7 @@ def cmd_run(args) -> int:
               "continue with --resume", file=sys.stderr)
         return 3
     finally:
-        if host is not None:
-            if hasattr(host, "stats"):
-                out.mkdir(parents=True, exist_ok=True)
-                (out / "vlm_stats.json").write_text(json.dumps(host.stats(), indent=1, default=str))
-            if hasattr(host, "close"):
-                host.close()
+        S.close_host(host, out)
     progress.close()
     label = f"{host.name if host is not None else args.proposer} (Par {args.par}, Ser {args.ser})"
     print(format_table(metrics, splits, label))
@@ -264,6 +234,26 @@ def _params_dict(params) -> dict | None:
     if params is None or not dataclasses.is_dataclass(params):
         return None
     return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
+def add_sweep_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("sweep", help="evaluate a grid of configurations from a TOML or YAML file (docs/sweep.md)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("grid", help="grid file: .toml, .yaml or .yml (docs/sweep.md)")
+    p.add_argument("--out", default=None, help="sweep folder (default results/sweeps/<name>); a sweep already "
+                   "there is continued: finished configurations are skipped, partial ones resume")
+    p.add_argument("--overwrite", action="store_true", help="replace the sweep in --out")
+    p.add_argument("--dry-run", action="store_true", help="print the expanded configurations and groups; run nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_sweep)
+    return p
+
+
+def cmd_sweep(args) -> int:
+    _setup_jax()
+    from ttsjax import sweep
+
+    return sweep.cmd_sweep(args)
 
 
 def add_rescore_parser(sub) -> argparse.ArgumentParser:
@@ -308,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command")
     add_run_parser(sub)
     add_rescore_parser(sub)
+    add_sweep_parser(sub)
     try:
         from ttsjax import scene_cli
     except ImportError:  # pragma: no cover - scene commands are optional while being developed
@@ -333,5 +324,7 @@ def main(argv=None) -> int:
         return 2
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # `python -m ttsjax.cli`: run the imported module, so its CliError is the one caught
+    from ttsjax.cli import main as _main
+
+    sys.exit(_main())
