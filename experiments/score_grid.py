@@ -22,8 +22,26 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import matplotlib
+
+def _devices_flag(argv) -> int:
+    """--devices N must take effect before JAX starts: N host devices, one thread each."""
+    n = 2
+    for i, a in enumerate(argv):
+        if a == "--devices" and i + 1 < len(argv):
+            n = int(argv[i + 1])
+        elif a.startswith("--devices="):
+            n = int(a.split("=", 1)[1])
+    if n > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                                   f" --xla_force_host_platform_device_count={n}").strip()
+    return n
+
+
+_devices_flag(sys.argv)
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -159,6 +177,7 @@ def main(argv=None):
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--peer-configs", type=int, default=8, help="configurations also run unshared (0: none)")
+    ap.add_argument("--devices", type=int, default=2, help="host devices the grid's batches are split over")
     ap.add_argument("--out", default="results/score_grid/corridor")
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -184,7 +203,8 @@ def main(argv=None):
             print(f"  {nodes} decisions, {open_nodes} open, {finished}/{len(weights) * len(eps)} finished",
                   flush=True)
 
-    result = G.ScoreGrid(ev).run(eps, base, weights, alpha, seed=args.seed, progress=progress)
+    result = G.ScoreGrid(ev, devices=args.devices).run(eps, base, weights, alpha, seed=args.seed,
+                                                        progress=progress)
     print(f"grid: {result.wall_s:.1f} s, {result.node_decisions} decisions computed for "
           f"{result.naive_decisions} ({result.naive_decisions / result.node_decisions:.1f}x shared)", flush=True)
     t0 = time.perf_counter()
@@ -198,7 +218,8 @@ def main(argv=None):
     timing = {"wall_s": result.wall_s, "metrics_s": metrics_s, "node_decisions": result.node_decisions,
               "naive_decisions": result.naive_decisions, "flights": result.flights,
               "sharing_factor": result.naive_decisions / result.node_decisions,
-              "configurations": len(weights), "episodes": len(eps),
+              "configurations": len(weights), "episodes": len(eps), "devices": args.devices,
+              "decisions_per_s": result.node_decisions / result.wall_s,
               "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__}}
     if args.peer_configs > 0:
         pick = np.linspace(0, len(weights) - 1, args.peer_configs).round().astype(int)
@@ -212,7 +233,8 @@ def main(argv=None):
             sorted((r.episode_id, r.termination, r.decisions, r.stop_index) for r in peer[i])
             == sorted((r.episode_id, r.termination, r.decisions, r.stop_index) for r in result.records[c])
             for i, c in enumerate(pick))
-        timing["peer"] = {"configs": len(pick), "config_indices": pick.tolist(), "wall_s": peer_s,
+        timing["peer"] = {"configs": len(pick), "config_indices": pick.tolist(), "wall_s": peer_s, "devices": 1,
+                          "decisions_per_s": sum(r.decisions for rs in peer.values() for r in rs) / peer_s,
                           "extrapolated_grid_s": peer_s / len(pick) * len(weights), "records_equal": equal}
         print(f"peer: {len(pick)} configurations unshared in {peer_s:.1f} s -> {len(weights)} would take "
               f"{timing['peer']['extrapolated_grid_s']:.0f} s; records equal: {equal}", flush=True)

@@ -137,11 +137,23 @@ def min_clearance(geoms: DeviceGeoms, point, radius) -> jax.Array:
     return jnp.minimum(nearest, ground_distance(point, radius))
 
 
-def _steps_clearance(geoms: DeviceGeoms, idx, positions, radius):
-    """Clearance (T,) of each position against the geoms `idx` (K,)."""
+def _steps_clearance(geoms: DeviceGeoms, idx, positions, radius, used=True):
+    """Clearance (T,) of each position against the geoms `idx` (K,) (those with `used` (K,))."""
     sub = jax.tree.map(lambda a: a[idx], geoms)
     d = _surface_distance(sub.type, sub.size, _local(sub, positions)) - radius  # (T, K)
-    return jnp.min(jnp.where(sub.valid, d, BIG), axis=-1)
+    return jnp.min(jnp.where(sub.valid & used, d, BIG), axis=-1)
+
+
+def counting_order(bins, n_bins: int):
+    """A stable permutation (N,) int32 that orders `bins` (N,) int (values 0..n_bins-1) ascending: a counting
+    sort (cumulative sums and one scatter), much cheaper on XLA:CPU than `argsort` when n_bins is small."""
+    n = bins.shape[0]
+    onehot = bins[:, None] == jnp.arange(n_bins)
+    within = jnp.cumsum(onehot, axis=0, dtype=jnp.int32) - 1                        # rank inside its bin
+    counts = jnp.sum(onehot, axis=0, dtype=jnp.int32)
+    start = jnp.cumsum(counts) - counts
+    slot = start[bins] + jnp.take_along_axis(within, bins[:, None], axis=1)[:, 0]
+    return jnp.zeros(n, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), unique_indices=True)
 
 
 def first_collision(geoms: DeviceGeoms, positions, radius, chunk: int = 32):
@@ -149,9 +161,9 @@ def first_collision(geoms: DeviceGeoms, positions, radius, chunk: int = 32):
     the ground (signed distance < 0), or -1 if none.
 
     Exact culling: with travel = max_t |p_t - p_0|, a geom at distance D from p_0 with bounding radius r
-    satisfies sd >= D - r - travel - radius at every step. Geoms are sorted by that bound and checked in
-    chunks of `chunk` (a static K); the loop stops as soon as the next chunk's smallest bound is >= 0, so
-    every geom that could collide is checked, however many there are (more than K only costs iterations)."""
+    satisfies sd >= D - r - travel - radius at every step. Only geoms whose bound is < 0 can collide; they are
+    checked in chunks of `chunk` (a static K) until all are done, however many there are (more than K only
+    costs iterations)."""
     positions = jnp.asarray(positions)
     p0 = positions[0]
     travel = jnp.max(jnp.linalg.norm(positions - p0, axis=-1))
@@ -163,20 +175,23 @@ def first_collision(geoms: DeviceGeoms, positions, radius, chunk: int = 32):
         return jnp.where(hit.any(), jnp.argmax(hit), -1).astype(jnp.int32)
     k = min(chunk, g)
     n_chunks = -(-g // k)
-    order = jnp.argsort(lower)
-    pad = n_chunks * k - g
-    order = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
-    lower_sorted = jnp.concatenate([lower[order[:g]], jnp.full((pad + 1,), jnp.inf)])
+    # The geoms that can collide (lower < 0) first, in index order; the loop runs until all are checked.
+    close = lower < 0
+    count = jnp.sum(close)
+    order = counting_order(jnp.where(close, 0, 1), 2)
+    order = jnp.concatenate([order, jnp.zeros(n_chunks * k - g, jnp.int32)])
     clear0 = ground_distance(positions, radius)
 
     def cond(carry):
         c, _ = carry
-        return (c < n_chunks) & (lower_sorted[c * k] < 0)
+        return (c < n_chunks) & (c * k < count)
 
     def body(carry):
         c, clear = carry
         idx = jax.lax.dynamic_slice(order, (c * k,), (k,))
-        return c + 1, jnp.minimum(clear, _steps_clearance(geoms, idx, positions, radius))
+        used = c * k + jnp.arange(k) < count
+        d = _steps_clearance(geoms, idx, positions, radius, used)
+        return c + 1, jnp.minimum(clear, d)
 
     _, clear = jax.lax.while_loop(cond, body, (jnp.int32(0), clear0))
     hit = clear < 0
