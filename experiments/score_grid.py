@@ -152,8 +152,11 @@ def markdown(summary, timing, args) -> str:
         p = timing["peer"]
         lines += [f"Peer in the same run: {p['configs']} configurations the plain way (`Evaluator.run_many`) took "
                   f"{p['wall_s']:.0f} s; at that rate the grid would take {p['extrapolated_grid_s']:.0f} s "
-                  f"({p['extrapolated_grid_s'] / timing['wall_s']:.1f}x the shared grid). Records equal: "
-                  f"{p['records_equal']}.", ""]
+                  f"({p['extrapolated_grid_s'] / timing['wall_s']:.1f}x the shared grid). Same episodes, same "
+                  f"random streams: {p['episodes_differing']} of {p['episodes_compared']} episode outcomes "
+                  f"differ from the grid's (float rounding differs between the two compiled programs and a "
+                  f"near-tie or a 1-ulp position can flip a later choice); SR grid - peer per configuration: "
+                  f"{', '.join(f'{d:+.1f}' for d in p['sr_grid_minus_peer'])} points.", ""]
     lines += ["## Best 10 by SR", "", head, *map(row, by_sr[:10]), "", "## Worst 5 by SR", "", head,
               *map(row, by_sr[-5:]), "", "## The paper's weights and the corners (alpha 10 m)", "", head,
               *map(row, default + corners), "",
@@ -229,15 +232,21 @@ def main(argv=None):
         for c, recs, _ in ev.run_many(eps, plist, seed=args.seed):
             peer[c] += recs
         peer_s = time.perf_counter() - t0
-        equal = all(
-            sorted((r.episode_id, r.termination, r.decisions, r.stop_index) for r in peer[i])
-            == sorted((r.episode_id, r.termination, r.decisions, r.stop_index) for r in result.records[c])
-            for i, c in enumerate(pick))
+        outcome = lambda r: (r.termination, r.decisions, r.stop_index)  # noqa: E731
+        differ, sr_delta = 0, []
+        for i, c in enumerate(pick):
+            mine = {r.episode_id: outcome(r) for r in result.records[c]}
+            differ += sum(mine[r.episode_id] != outcome(r) for r in peer[i])
+            sr = lambda recs: 100 * np.mean(M.per_episode(M.stack_records(recs), ("SR",))["SR"][0])  # noqa: E731
+            sr_delta.append(float(sr(result.records[c]) - sr(peer[i])))
         timing["peer"] = {"configs": len(pick), "config_indices": pick.tolist(), "wall_s": peer_s, "devices": 1,
                           "decisions_per_s": sum(r.decisions for rs in peer.values() for r in rs) / peer_s,
-                          "extrapolated_grid_s": peer_s / len(pick) * len(weights), "records_equal": equal}
+                          "extrapolated_grid_s": peer_s / len(pick) * len(weights),
+                          "episodes_compared": len(pick) * len(eps), "episodes_differing": differ,
+                          "records_equal": differ == 0, "sr_grid_minus_peer": sr_delta}
         print(f"peer: {len(pick)} configurations unshared in {peer_s:.1f} s -> {len(weights)} would take "
-              f"{timing['peer']['extrapolated_grid_s']:.0f} s; records equal: {equal}", flush=True)
+              f"{timing['peer']['extrapolated_grid_s']:.0f} s; {differ} of {len(pick) * len(eps)} episode "
+              f"outcomes differ; SR grid - peer: {np.round(sr_delta, 2).tolist()}", flush=True)
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
     with open(out / "configs.csv", "w") as f:
         keys = ["config", "w_obs", "w_tar", "w_prog", "alpha", "episodes", *METRICS, "SR_lo", "SR_hi"]

@@ -6,8 +6,10 @@ every random stream depends on (seed, episode, decision) only, never on the conf
 under C configurations is a tree: a node is one (episode, decision history) shared by the set of
 configurations that made exactly those choices; each decision observes and proposes once per node, selects
 under all C configurations at once (the configuration axis is a batch axis of the compiled program), and
-flies once per distinct choice. The records a configuration gets are exactly those `Evaluator.run` gives it
-alone (tested); the work is the number of tree nodes instead of C x episodes x decisions.
+flies once per distinct choice. The records a configuration gets are those `Evaluator.run` gives it alone,
+up to float rounding: the two are different compiled programs, and a last-bit difference in a position can
+flip a later near-tie (tests: identical on the CI episodes; experiment 6: 2 of 2,048 episode outcomes
+differ). The work is the number of tree nodes instead of C x episodes x decisions.
 
     grid = ScoreGrid(evaluator)
     result = grid.run(episodes, base_params, weights (C, 3), alpha (C,))
@@ -150,7 +152,8 @@ class ScoreGrid:
             progress: Callable[[int, int, int], None] | None = None) -> GridResult:
         """Evaluate configurations c = (weights[c], alpha[c]) (C of them; everything else from `base`) on
         `episodes`. `indices` (default 0..n-1) seed the episodes' random streams as in `Evaluator.run`, so
-        configuration c's records equal `Evaluator.run(episodes, base with c's score)`.
+        configuration c's records are those of `Evaluator.run(episodes, base with c's score)` (up to float
+        rounding, see the module docstring).
         `progress(node decisions so far, open nodes, finished (configuration, episode) pairs)`."""
         ev, cfg = self.ev, self.ev.config
         episodes = list(episodes)
