@@ -157,6 +157,19 @@ def markdown(summary, timing, args) -> str:
                   f"differ from the grid's (float rounding differs between the two compiled programs and a "
                   f"near-tie or a 1-ulp position can flip a later choice); SR grid - peer per configuration: "
                   f"{', '.join(f'{d:+.1f}' for d in p['sr_grid_minus_peer'])} points.", ""]
+    if "holdout" in timing:
+        h = timing["holdout"]
+        lines += [f"## Held out: {h['episodes']} further episodes of the split ({h['wall_s']:.0f} s)", "",
+                  f"The best of {len(summary)} configurations on {args.episodes} episodes is an optimistic "
+                  "estimate (winner's curse). "
+                  "Re-evaluated on episodes the grid did not use:", "",
+                  "| configuration | w_obs / w_tar / w_prog | alpha | SR on the grid's episodes | SR held out "
+                  "[95 % CI] | collision held out |", "|---|---|---|---|---|---|"]
+        for r in h["rows"]:
+            lines.append(f"| {r['label']} | {r['w_obs']:.1f} / {r['w_tar']:.1f} / {r['w_prog']:.1f} | "
+                         f"{r['alpha']:g} | {r['grid_SR']:.1f} | {r['SR']:.1f} [{r['SR_ci'][0]:.1f}, "
+                         f"{r['SR_ci'][1]:.1f}] | {r['collision']:.1f} |")
+        lines.append("")
     lines += ["## Best 10 by SR", "", head, *map(row, by_sr[:10]), "", "## Worst 5 by SR", "", head,
               *map(row, by_sr[-5:]), "", "## The paper's weights and the corners (alpha 10 m)", "", head,
               *map(row, default + corners), "",
@@ -181,6 +194,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--peer-configs", type=int, default=8, help="configurations also run unshared (0: none)")
     ap.add_argument("--devices", type=int, default=2, help="host devices the grid's batches are split over")
+    ap.add_argument("--holdout", type=int, default=-1, help="held-out episodes (after the grid's) on which the best "
+                    "configuration and the paper's weights are re-evaluated (-1: the rest of the split, 0: none)")
     ap.add_argument("--out", default="results/score_grid/corridor")
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -247,6 +262,30 @@ def main(argv=None):
         print(f"peer: {len(pick)} configurations unshared in {peer_s:.1f} s -> {len(weights)} would take "
               f"{timing['peer']['extrapolated_grid_s']:.0f} s; {differ} of {len(pick) * len(eps)} episode "
               f"outcomes differ; SR grid - peer: {np.round(sr_delta, 2).tolist()}", flush=True)
+    holdout = E.load_split(args.split)[args.episodes:]
+    holdout = holdout if args.holdout < 0 else holdout[: args.holdout]
+    if holdout:  # the best of 660 on 256 episodes is optimistic (winner's curse): check it on unseen episodes
+        best = max(summary, key=lambda r: r["SR"])
+        paper = next((r for r in summary if abs(r["w_obs"] - 0.5) < 1e-6 and abs(r["w_tar"] - 0.3) < 1e-6
+                      and abs(r["alpha"] - 10) < 1e-6), None)
+        rows = [("best on the grid", best)] + ([("paper weights", paper)] if paper else [])
+        plist = [base.replace(score=base.score.replace(weights=weights[r["config"]], alpha=alpha[r["config"]]))
+                 for _, r in rows]
+        t0 = time.perf_counter()
+        recs = {i: [] for i in range(len(plist))}
+        offset = args.episodes
+        items = [(k, c, offset + k) for c in range(len(plist)) for k in range(len(holdout))]
+        for c, rs, _ in ev.run_many(holdout, plist, items, seed=args.seed):
+            recs[c] += rs
+        timing["holdout"] = {"episodes": len(holdout), "wall_s": time.perf_counter() - t0, "rows": []}
+        for i, (label, r) in enumerate(rows):
+            m = M.compute_metrics(recs[i], METRICS, by=(), bootstrap=1000, seed=args.seed)["all"]
+            timing["holdout"]["rows"].append({"label": label, "config": r["config"], "w_obs": r["w_obs"],
+                                              "w_tar": r["w_tar"], "w_prog": r["w_prog"], "alpha": r["alpha"],
+                                              "grid_SR": r["SR"], "SR": m["SR"], "SR_ci": m["SR_ci"],
+                                              "collision": m["collision"]})
+            print(f"held out ({len(holdout)} episodes): {label} {r['w_obs']:.1f}/{r['w_tar']:.1f}/{r['w_prog']:.1f} "
+                  f"alpha {r['alpha']:g}: SR {m['SR']:.1f} {m['SR_ci']} (grid {r['SR']:.1f})", flush=True)
     (out / "timing.json").write_text(json.dumps(timing, indent=1))
     with open(out / "configs.csv", "w") as f:
         keys = ["config", "w_obs", "w_tar", "w_prog", "alpha", "episodes", *METRICS, "SR_lo", "SR_hi"]
