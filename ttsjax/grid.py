@@ -8,8 +8,8 @@ configurations that made exactly those choices; each decision observes and propo
 under all C configurations at once (the configuration axis is a batch axis of the compiled program), and
 flies once per distinct choice. The records a configuration gets are those `Evaluator.run` gives it alone,
 up to float rounding: the two are different compiled programs, and a last-bit difference in a position can
-flip a later near-tie (tests: identical on the CI episodes; experiment 6: 2 of 2,048 episode outcomes
-differ). The work is the number of tree nodes instead of C x episodes x decisions.
+flip a later near-tie (tests: identical on the CI episodes; experiment 6: 5 of 2,048 episode outcomes
+differ, no configuration's SR changes). The work is the number of tree nodes instead of C x episodes x decisions.
 
     grid = ScoreGrid(evaluator)
     result = grid.run(episodes, base_params, weights (C, 3), alpha (C,))
