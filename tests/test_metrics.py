@@ -223,6 +223,8 @@ def test_bootstrap_contains_mean_narrows_and_is_deterministic():
         assert np.diff(b[f"{name}_ci"])[0] < np.diff(a[f"{name}_ci"])[0]
     assert M.compute_metrics(small, bootstrap=300, seed=7) == M.compute_metrics(small, bootstrap=300, seed=7)
     assert M.compute_metrics(small, bootstrap=300, seed=7) != M.compute_metrics(small, bootstrap=300, seed=8)
+    shuffled = [small[i] for i in np.random.default_rng(5).permutation(len(small))]
+    assert M.compute_metrics(shuffled, bootstrap=300, seed=7) == M.compute_metrics(small, bootstrap=300, seed=7)
 
 
 def test_masked_metric_mean_and_count():

@@ -188,10 +188,9 @@ def test_per_configuration_folders_equal_plain_runs_and_the_summary(full):
         _, ref, _ = EV.evaluate(eps, cfg, params, evaluator=ev)
         got = json.loads((out / c.name / "metrics.json").read_text())
         assert set(got) == set(ref)
-        for group, values in ref.items():   # bootstrap intervals depend on the order rows were written
+        for group, values in ref.items():   # intervals too: the bootstrap does not depend on the write order
             for key, v in values.items():
-                if not key.endswith("_ci"):
-                    assert got[group][key] == pytest.approx(v, abs=1e-9), (c.name, group, key)
+                assert got[group][key] == pytest.approx(v, abs=1e-9), (c.name, group, key)
         stored = json.loads((out / c.name / "config.json").read_text())
         assert stored["par"] == c.settings["par"] and stored["eval"]["safety"] == c.settings["safety"]
         assert stored["settings"] == c.settings and stored["command"] == "ttsjax sweep"

@@ -389,13 +389,16 @@ def compute_metrics(
     """Aggregates per group: "all", then every prefix of `by` ("TS", "TS/easy", ...).
 
     Returns {group: {"n": episodes, name: mean, f"{name}_ci": [lo, hi], f"{name}_n": valid count}}.
-    Percentages for SR/OSR/SPL/rates, metres for NE. Deterministic for a given seed (each group's
-    resamples depend only on the seed and the group's key). None where a metric has no valid episode."""
+    Percentages for SR/OSR/SPL/rates, metres for NE. Deterministic for a given seed and independent of the
+    order of `records` (each group's resamples depend only on the seed and the group's key). None where a
+    metric has no valid episode."""
     names = tuple(names)
     for n in names:
         get_metric(n)
     if len(records) == 0:
         return {}
+    # a fixed order, so the bootstrap intervals do not depend on the order episodes finished or were written
+    records = sorted(records, key=lambda r: (str(r.split), str(r.episode_id)))
     kernels = per_episode(stack_records(records), names)
     values = {k: (np.asarray(v), np.asarray(ok)) for k, (v, ok) in kernels.items()}
     labels = {field: np.array([str(getattr(r, field)) for r in records]) for field in by}
