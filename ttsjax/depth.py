@@ -43,7 +43,7 @@ import mujoco
 import numpy as np
 
 from ttsjax import scene as scene_lib
-from ttsjax.collision import BOX, CAPSULE, SPHERE, DeviceGeoms, mujoco_xml
+from ttsjax.collision import BOX, CAPSULE, SPHERE, DeviceGeoms, counting_order, mujoco_xml
 
 VIEW_NAMES = ("front", "left", "right", "rear", "down")
 _VIEW_YAW = (0.0, 0.5 * math.pi, -0.5 * math.pi, math.pi)
@@ -254,14 +254,10 @@ def cast_depth(geoms: DeviceGeoms, pos, yaw, resolution: int = 32, max_depth: fl
         inside = (vf * tan - jnp.abs(vr) >= -tol) & (vf * tan - jnp.abs(vu) >= -tol)
         keep = inside & (lower < max_depth)[:, None] & geoms.valid[:, None]
         # Per view: its kept geoms by lower bound, then the rest. One sort for all views (sorting is the
-        # costly part on CPU at low resolution), then a stable partition per view by a scatter.
-        glob = jnp.argsort(jnp.where(geoms.valid, lower, jnp.inf))  # (G,)
-        keep_s = keep[glob].T  # (5, G) in global order
-        rank = jnp.cumsum(keep_s, axis=1) - 1
-        count = rank[:, -1:] + 1
-        slot = jnp.where(keep_s, rank, count + jnp.arange(g) - rank - 1)  # a permutation of 0..G-1 per view
-        order = jnp.zeros((5, g), jnp.int32).at[jnp.arange(5)[:, None], slot].set(
-            jnp.broadcast_to(glob.astype(jnp.int32), (5, g)))
+        # costly part on CPU at low resolution), then a stable kept-first partition per view.
+        glob = jnp.argsort(jnp.where(geoms.valid, lower, jnp.inf)).astype(jnp.int32)  # (G,)
+        kept_first = jax.vmap(lambda m: counting_order(jnp.where(m, 0, 1), 2))(keep[glob].T)  # (5, G)
+        order = glob[kept_first]
         key = jnp.where(keep, lower[:, None], jnp.inf).T  # (5, G)
     else:
         key = jnp.broadcast_to(jnp.where(geoms.valid, -jnp.inf, jnp.inf), (5, g))
