@@ -21,9 +21,9 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ttsjax import collision as C  # noqa: E402
-from ttsjax import depth as D  # noqa: E402
-from ttsjax.scene import load_scene  # noqa: E402
+from ttsjax.sim import collision as C  # noqa: E402
+from ttsjax.sim import depth as D  # noqa: E402
+from ttsjax.world.scene import load_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -28,8 +28,8 @@ import mujoco  # noqa: E402
 import mujoco.rollout  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ttsjax.flight import UAVState, make_flight  # noqa: E402
-from ttsjax.quadrotor import ControllerGains, QuadParams, flight_model  # noqa: E402
+from ttsjax.sim.flight import UAVState, make_flight  # noqa: E402
+from ttsjax.sim.quadrotor import ControllerGains, QuadParams, flight_model  # noqa: E402
 
 MJX_CHUNK = 2048
 NOT_NEEDED_IN_MJX_STEP = (

@@ -23,12 +23,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ttsjax import depth as depth_lib  # noqa: E402
-from ttsjax import pipeline, proposers, scoring  # noqa: E402
+from ttsjax.policy import pipeline, proposers, scoring  # noqa: E402
+from ttsjax.sim import depth as depth_lib  # noqa: E402
 
 
 def numpy_score(cands, pos, goal, depth, w=(0.5, 0.3, 0.2), alpha=10.0, roi=0.5):
-    """The paper's score in vectorised NumPy (the peer; same maths as ttsjax.scoring 'paper'/'oracle')."""
+    """The paper's score in vectorised NumPy (the peer; same maths as ttsjax.policy.scoring 'paper'/'oracle')."""
     h, wd = depth.shape[-2:]
     r0, r1 = int(round(h * (1 - roi) / 2)), int(round(h * (1 + roi) / 2))
     c0, c1 = int(round(wd * (1 - roi) / 2)), int(round(wd * (1 + roi) / 2))

@@ -19,8 +19,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 
 def timed(fn, repeats):

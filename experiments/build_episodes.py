@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from ttsjax import episodes as E
-from ttsjax import maps
+from ttsjax.world import episodes as E
+from ttsjax.world import maps
 
 
 def stats(eps: list[E.Episode]) -> dict:

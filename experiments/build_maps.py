@@ -12,8 +12,8 @@ import argparse
 import json
 import sys
 
-from ttsjax import citygen, maps
-from ttsjax import scene as sc
+from ttsjax.world import citygen, maps
+from ttsjax.world import scene as sc
 
 # (name, style, seed, role): two maps of each seen style, one of each unseen-only style, plus Helsinki.
 PROCEDURAL = [(f"{style}_{k}", style, k, "seen") for style in citygen.SEEN_STYLES for k in (0, 1)]
@@ -26,7 +26,7 @@ def build() -> dict[str, tuple[sc.Scene, dict]]:
     for name, style, seed, role in PROCEDURAL:
         out[name] = (citygen.generate_city(style, seed, name=name), {"seed": seed, "role": role})
     try:
-        from ttsjax import osm
+        from ttsjax.world import osm
 
         helsinki = osm.helsinki_scene(name=HELSINKI)
     except ImportError:

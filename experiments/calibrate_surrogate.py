@@ -17,8 +17,8 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 PAPER_TS = {"NE": 110.99, "SR": 22.94, "OSR": 44.92, "SPL": 19.50}
 

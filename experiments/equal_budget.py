@@ -15,9 +15,9 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
-from ttsjax import proposers as P  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.policy import proposers as P  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 PLAN = [  # (label, par, ser, reflection)
     ("ERS (Par 3, Ser 2), reflection helps", 3, 2, "helps"),

@@ -23,9 +23,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
-from ttsjax import scene_cli  # noqa: E402
+from ttsjax.cli import scene as scene_cli  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 
 def candidate_figure(episode, out: Path, n: int = 100, seed: int = 0) -> dict:

@@ -24,8 +24,8 @@ import matplotlib  # noqa: E402
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 PAPER_CONFIGS = [(1, 1), (2, 1), (3, 1), (1, 2), (3, 2)]
 EXTENDED = [(5, 2), (8, 2), (3, 4)]

@@ -1,5 +1,5 @@
 """Does the published safety term change any selection at all? Open-loop re-selection of the recorded first
-decisions of a Par 3, Ser 2 run (3,005 episodes) under other safety and goal modes (`ttsjax.rescore`: no
+decisions of a Par 3, Ser 2 run (3,005 episodes) under other safety and goal modes (`ttsjax.evaluation.rescore`: no
 physics, no VLM), against the choices the run made with the paper's score. Closed-loop effects of the same
 switch are in results/table1/ (paper vs corridor rows). Writes results/safety_modes/.
 
@@ -15,7 +15,7 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from ttsjax import rescore  # noqa: E402
+from ttsjax.evaluation import rescore  # noqa: E402
 
 VARIANTS = [
     ("paper safety, w_obs = 0 (the term removed)", dict(weights=(0.0, 0.3, 0.2), safety="paper")),

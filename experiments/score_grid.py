@@ -2,7 +2,7 @@
 
 Weights (w_obs, w_tar, w_prog) on the simplex at `--step` resolution, times `--alphas`; every configuration
 flies the same `--episodes` episodes of `--split` (common random numbers). The configurations are a batch axis
-of one compiled program (`ttsjax.grid.ScoreGrid`): a decision is observed and proposed once for all
+of one compiled program (`ttsjax.evaluation.grid.ScoreGrid`): a decision is observed and proposed once for all
 configurations that share its history, selected under every configuration at once, and flown once per distinct
 choice. As a peer measured in the same run, `--peer-configs` of the configurations are also run the plain way
 (`Evaluator.run_many`, per-slot parameters, nothing shared); their records must equal the grid's.
@@ -50,10 +50,10 @@ import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
-from ttsjax import grid as G  # noqa: E402
-from ttsjax import metrics as M  # noqa: E402
+from ttsjax.evaluation import grid as G  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.evaluation import metrics as M  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 METRICS = ("SR", "OSR", "NE", "SPL", "collision", "tokens")
 

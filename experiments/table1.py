@@ -23,8 +23,8 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax.numpy as jnp  # noqa: E402
 
-from ttsjax import episodes as E  # noqa: E402
-from ttsjax import evaluate as EV  # noqa: E402
+from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.world import episodes as E  # noqa: E402
 
 SPLITS = ("ts", "uo", "um")
 PAPER = {  # NE, SR, OSR, SPL per split (REFERENCE.md)

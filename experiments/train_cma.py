@@ -35,8 +35,8 @@ def main(argv=None):
 
     import jax
 
-    from ttsjax import text
-    from ttsjax.learned import cma, demos, train
+    from ttsjax.policy.learned import cma, demos, train
+    from ttsjax.world import text
 
     log = lambda m: print(m, flush=True)  # noqa: E731
     dcfg = demos.DemoConfig(seed=a.seed, n_episodes=a.n_episodes, n_on=a.n_on, n_off=a.n_off)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from ttsjax import citygen, maps
-from ttsjax import scene as sc
+from ttsjax.world import citygen, maps
+from ttsjax.world import scene as sc
 
 ALL_MAPS = maps.list_maps()
 PROCEDURAL = [n for n in ALL_MAPS if maps.map_info(n)["style"] in citygen.STYLES]

@@ -6,8 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import collision as C
-from ttsjax import scene as scene_lib
+from ttsjax.sim import collision as C
+from ttsjax.world import scene as scene_lib
 
 R = 0.4
 

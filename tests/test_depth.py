@@ -8,9 +8,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import collision as C
-from ttsjax import depth as D
-from ttsjax import scene as scene_lib
+from ttsjax.sim import collision as C
+from ttsjax.sim import depth as D
+from ttsjax.world import scene as scene_lib
 
 RES = 10
 

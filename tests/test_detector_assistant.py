@@ -3,9 +3,9 @@
 import jax.numpy as jnp
 import numpy as np
 
-from ttsjax import assistant, collision, depth, detector
-from ttsjax.proposers import HINT_CRUISE, HINT_LANDING, HINT_LEFT, HINT_NONE, HINT_RIGHT, HINT_TAKEOFF
-from ttsjax.scene import Geoms
+from ttsjax.policy.proposers import HINT_CRUISE, HINT_LANDING, HINT_LEFT, HINT_NONE, HINT_RIGHT, HINT_TAKEOFF
+from ttsjax.sim import assistant, collision, depth, detector
+from ttsjax.world.scene import Geoms
 
 
 def _boxes(centres, half):

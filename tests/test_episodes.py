@@ -10,9 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import episodes as E
-from ttsjax import maps, objects
-from ttsjax import scene as sc
+from ttsjax.world import episodes as E
+from ttsjax.world import maps, objects
+from ttsjax.world import scene as sc
 
 PROBE = 0.05  # radius of the MuJoCo probe sphere, added back to its distances
 CLEARANCE = 1.0  # the planner's guarantee (UAV radius 0.3 m + 0.7 m); the committed paths keep 2 m

@@ -7,9 +7,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ttsjax import cli, episodes
-from ttsjax import evaluate as EV
-from ttsjax import results as R
+from ttsjax.cli import app as cli
+from ttsjax.evaluation import loop as EV
+from ttsjax.evaluation import results as R
+from ttsjax.world import episodes
 
 CONFIG = EV.EvalConfig(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12,
                        batch_size=4, decision_time=3.0)
@@ -140,7 +141,7 @@ def test_cli_run_writes_a_results_folder(tmp_path, capsys):
 
 
 def test_rescoring_a_run_reproduces_its_choices_and_counts_changes(run):
-    from ttsjax import rescore
+    from ttsjax.evaluation import rescore
 
     _, recs, _, out = run
     same = rescore.rescore(out, weights=(0.5, 0.3, 0.2), alpha=10.0)

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from ttsjax import episodes, grid
-from ttsjax import evaluate as EV
+from ttsjax.evaluation import grid
+from ttsjax.evaluation import loop as EV
+from ttsjax.world import episodes
 
 CONFIG = EV.EvalConfig(proposer="surrogate", p_max=3, s_max=2, engine="rigid", resolution=8, max_decisions=12,
                        batch_size=4, decision_time=3.0, safety="corridor")
@@ -63,8 +64,9 @@ import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import json, sys
 import numpy as np
-from ttsjax import episodes, grid
-from ttsjax import evaluate as EV
+from ttsjax.world import episodes
+from ttsjax.evaluation import grid
+from ttsjax.evaluation import loop as EV
 sys.path.insert(0, os.path.dirname(sys.argv[1]))
 import test_grid as T
 ev = EV.Evaluator(T.CONFIG)

@@ -7,11 +7,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ttsjax import depth as depth_lib
-from ttsjax import text
-from ttsjax.learned import cma, demos, train
-from ttsjax.learned.proposer import CMAProposer
-from ttsjax.proposers import EpisodeInfo, Observation
+from ttsjax.policy.learned import cma, demos, train
+from ttsjax.policy.learned.proposer import CMAProposer
+from ttsjax.policy.proposers import EpisodeInfo, Observation
+from ttsjax.sim import depth as depth_lib
+from ttsjax.world import text
 
 SMALL = dict(dim=32, heads=2, hidden=64, cnn_channels=(8, 16, 16), components=3)
 
@@ -54,7 +54,7 @@ def test_demos_shapes_and_labels(data):
     assert np.isfinite(data["depth"].astype(np.float32)).all() and (data["depth"] > 0).all()
     assert list(data["kind"][:7]) == [0, 1, 1, 1, 2, 2, 2]
     assert data["is_val"].sum() == 7                      # one of the four episodes held out, all its poses
-    from ttsjax import episodes
+    from ttsjax.world import episodes
     eps = episodes.load_split("train")
     for i in range(n):
         ep = eps[data["episode"][i]]

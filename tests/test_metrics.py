@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ttsjax import metrics as M
+from ttsjax.evaluation import metrics as M
 
 R = 20.0
 

@@ -7,8 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import objects
-from ttsjax import scene as sc
+from ttsjax.world import objects
+from ttsjax.world import scene as sc
 
 
 def _mujoco_model(geoms: sc.Geoms):

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from ttsjax import citygen, maps, osm
-from ttsjax import scene as sc
+from ttsjax.world import citygen, maps, osm
+from ttsjax.world import scene as sc
 
 
 def test_committed_helsinki_map():

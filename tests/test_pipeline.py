@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ttsjax import depth as depth_lib
-from ttsjax import pipeline, proposers
-from ttsjax.proposers import EpisodeInfo, Observation, SurrogateParams, SurrogateVLM
+from ttsjax.policy import pipeline, proposers
+from ttsjax.policy.proposers import EpisodeInfo, Observation, SurrogateParams, SurrogateVLM
+from ttsjax.sim import depth as depth_lib
 
 
 def make_obs(position=(0.0, 0.0, 10.0), yaw=0.0, depth_value=100.0, hint=proposers.HINT_NONE, step=0,

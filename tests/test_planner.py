@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ttsjax import planner as pl
-from ttsjax import scene as sc
+from ttsjax.world import planner as pl
+from ttsjax.world import scene as sc
 
 
 def boxes(specs, extent=(0.0, 0.0, 100.0, 100.0), name="hand"):

@@ -13,9 +13,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from ttsjax import scene as scene_mod
-from ttsjax.flight import ENGINES, FlightResult, UAVState, make_flight, make_step
-from ttsjax.quadrotor import (
+from ttsjax.sim.flight import ENGINES, FlightResult, UAVState, make_flight, make_step
+from ttsjax.sim.quadrotor import (
     ControllerGains,
     QuadParams,
     desired_yaw,
@@ -26,6 +25,7 @@ from ttsjax.quadrotor import (
     uav_actuator_xml,
     uav_body_xml,
 )
+from ttsjax.world import scene as scene_mod
 
 PARAMS = QuadParams()
 DT = PARAMS.timestep

@@ -6,8 +6,8 @@ import zlib
 import numpy as np
 import pytest
 
-from ttsjax import collision, depth, render
-from ttsjax import scene as sc
+from ttsjax.sim import collision, depth, render
+from ttsjax.world import scene as sc
 
 OK, REASON = render.available()
 needs_gl = pytest.mark.skipif(not OK, reason=f"no OpenGL backend: {REASON}")

@@ -7,8 +7,8 @@ import pyarrow.parquet as pq
 import pytest
 from test_metrics import random_records
 
-from ttsjax import metrics as M
-from ttsjax import results as R
+from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation import results as R
 
 CONFIG = {"proposer": "surrogate", "par": 3, "ser": 2, "weights": [0.5, 0.3, 0.2], "seed": 0, "notes": "x"}
 RECORDS = random_records(30, seed=11)

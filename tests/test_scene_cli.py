@@ -2,10 +2,9 @@
 
 import mujoco
 import numpy as np
-import pytest
 
-from ttsjax import episodes as E
-from ttsjax import scene_cli
+from ttsjax.cli import scene as scene_cli
+from ttsjax.world import episodes as E
 
 SPLIT = "ci_ts" if E.split_path("ci_ts").exists() else "ts"
 RES = 16
@@ -84,10 +83,8 @@ def test_export_mjcf_and_depth_match_mj_ray(tmp_path):
 
 
 def test_wired_into_ttsjax_cli(capsys):
-    cli = pytest.importorskip("ttsjax.cli")
-    parser = cli.build_parser()
-    if "scene" not in parser._subparsers._group_actions[0].choices:
-        pytest.skip("ttsjax.cli does not register the scene commands yet")
+    from ttsjax import cli
+
     assert cli.main(["scene", "list", SPLIT]) == 0
     assert len(capsys.readouterr().out.splitlines()) == len(E.load_split(SPLIT))
     assert cli.main(["scene", "list", "bogus"]) == 2

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ttsjax import scoring
+from ttsjax.policy import scoring
 
 
 def reference_score(cands, pos, goal, depth, w=(0.5, 0.3, 0.2), alpha=10.0, roi=0.5):

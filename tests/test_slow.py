@@ -2,8 +2,8 @@
 
 import pytest
 
-from ttsjax import episodes
-from ttsjax import evaluate as EV
+from ttsjax.evaluation import loop as EV
+from ttsjax.world import episodes
 
 
 @pytest.mark.slow

@@ -8,10 +8,11 @@ import shutil
 import jax.numpy as jnp
 import pytest
 
-from ttsjax import cli, episodes
-from ttsjax import evaluate as EV
-from ttsjax import results as R
 from ttsjax import sweep as S
+from ttsjax.cli import app as cli
+from ttsjax.evaluation import loop as EV
+from ttsjax.evaluation import results as R
+from ttsjax.world import episodes
 
 FIXED = """[fixed]
 split = "ci_ts"
@@ -207,7 +208,7 @@ def test_per_configuration_folders_equal_plain_runs_and_the_summary(full):
     assert meta["grid_text"] == grid.read_text() and meta["complete"]
     assert [g["id"] for g in meta["groups"]] == ["g0", "g1"] and meta["groups"][0]["p_max"] == 2
     assert all(g["wall_s"] > 0 for g in meta["sessions"][-1]["groups"])
-    from ttsjax import rescore
+    from ttsjax.evaluation import rescore
 
     assert rescore.rescore(out / names[1])["changed"] == 0      # an ordinary results folder
 

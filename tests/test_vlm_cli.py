@@ -6,7 +6,7 @@ import json
 import pyarrow.parquet as pq
 from vlm_server import ScriptedServer
 
-from ttsjax import cli
+from ttsjax.cli import app as cli
 
 ARGS = ["run", "--split", "ci_ts", "--episodes", "2", "--par", "2", "--ser", "2", "--engine", "rigid",
         "--resolution", "8", "--max-decisions", "3", "--batch-size", "2", "--quiet", "--image-source", "depth",
@@ -44,10 +44,10 @@ def test_server_gone_stops_cleanly(tmp_path, capsys):
 def test_server_going_away_mid_run_keeps_finished_episodes_and_resumes(tmp_path):
     import pytest
 
-    from ttsjax import episodes
-    from ttsjax import evaluate as EV
-    from ttsjax.proposers import ProposerUnavailable
-    from ttsjax.vlm.proposer import OpenAIProposer
+    from ttsjax.evaluation import loop as EV
+    from ttsjax.policy.proposers import ProposerUnavailable
+    from ttsjax.policy.vlm.proposer import OpenAIProposer
+    from ttsjax.world import episodes
 
     eps = episodes.load_split("ci_ts")[:2]
     config = EV.EvalConfig(p_max=2, s_max=1, engine="rigid", resolution=8, max_decisions=3, batch_size=1)

@@ -6,9 +6,9 @@ import time
 import pytest
 from vlm_server import ScriptedServer
 
-from ttsjax.proposers import ProposerUnavailable
-from ttsjax.vlm import parse
-from ttsjax.vlm.client import Call, ChatClient, split_tokens
+from ttsjax.policy.proposers import ProposerUnavailable
+from ttsjax.policy.vlm import parse
+from ttsjax.policy.vlm.client import Call, ChatClient, split_tokens
 
 MSG = [{"role": "user", "content": "go"}]
 

@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 from vlm_server import ScriptedServer, default_reply
 
-from ttsjax import episodes, render
-from ttsjax.evaluate import EvalConfig, evaluate
-from ttsjax.proposers import ProposerUnavailable
-from ttsjax.vlm import cli_args, prompts, store
-from ttsjax.vlm.proposer import OpenAIProposer, ReplayProposer, estimate_cost
+from ttsjax.cli import vlm_args as cli_args
+from ttsjax.evaluation.loop import EvalConfig, evaluate
+from ttsjax.policy.proposers import ProposerUnavailable
+from ttsjax.policy.vlm import prompts, store
+from ttsjax.policy.vlm.proposer import OpenAIProposer, ReplayProposer, estimate_cost
+from ttsjax.sim import render
+from ttsjax.world import episodes
 
 FAST = {"timeout": 1.0, "max_retries": 1, "backoff": 0.01, "backoff_max": 0.02}
 

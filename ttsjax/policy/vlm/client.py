@@ -1,0 +1,288 @@
+"""A small OpenAI-compatible chat-completions client (stdlib only: http.client, json, concurrent.futures).
+
+`ChatClient.complete_many(calls)` answers a list of logical calls `Call(messages, n, seed)`, each wanting n
+sampled replies, with at most `max_concurrency` HTTP requests in flight. Per server it learns, once:
+  - whether `n > 1` works: a 400/422 to an `n > 1` request, or fewer choices than asked, switches to n
+    requests of n = 1 with seeds `seed, seed + 1, ...` (llama.cpp, Ollama);
+  - whether structured output works: a 400/422 to a request with `response_format` (JSON schema of the
+    waypoint) switches to plain text (the parser's regex fallbacks then do the work).
+Retries: 429, 5xx, timeouts and connection errors are retried `max_retries` times with exponential backoff
+(`backoff * 2**attempt`, capped at `backoff_max`, honouring Retry-After up to the cap). `timeout` is the
+socket timeout of each connect/read, seconds.
+Failure policy: a request still failing after its retries with a connection error or a 5xx, or a 401/403/404
+(misconfiguration), raises `ttsjax.policy.proposers.ProposerUnavailable` (the server is gone: the evaluator stops
+cleanly and `--resume` continues). Other failures (timeouts, 429 after retries, other 4xx) are returned as a
+`Completion` with `error` set, counted by the caller and replaced by a fallback, unless `max_consecutive_failures`
+requests in a row failed, which also raises `ProposerUnavailable`.
+Tokens: `usage.prompt_tokens` + `usage.completion_tokens` of each HTTP response. A response with n choices
+(vLLM counts the prompt once, sums completions) is split evenly over its choices (integer split, remainder to
+the first ones), so the per-candidate numbers sum exactly to what the server reported.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import http.client
+import json
+import os
+import socket
+import threading
+import time
+import urllib.parse
+
+from ttsjax.policy.proposers import ProposerUnavailable
+
+WAYPOINT_SCHEMA = {
+    "type": "json_schema",
+    "json_schema": {
+        "name": "waypoint",
+        "strict": True,
+        "schema": {
+            "type": "object",
+            "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+            "required": ["x", "y", "z"],
+            "additionalProperties": False,
+        },
+    },
+}
+
+
+@dataclasses.dataclass
+class Call:
+    """One logical call: `n` sampled replies to `messages`; `seed` the base seed; `meta` is the caller's."""
+
+    messages: list
+    n: int = 1
+    seed: int = 0
+    meta: dict = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class Completion:
+    """Replies of one logical call: `texts` (n, "" where missing), `tokens` (n,) per candidate, `prompt_tokens`
+    / `completion_tokens` totals as reported, `error` (None, or why the call failed after its retries),
+    `responses` the raw JSON responses (kept by the recorder)."""
+
+    texts: list
+    tokens: list
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    error: str | None = None
+    usage_missing: bool = False
+    responses: list = dataclasses.field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "Completion":
+        return Completion(**{f.name: d[f.name] for f in dataclasses.fields(Completion) if f.name in d})
+
+
+class _HTTPError(Exception):
+    def __init__(self, status: int, body: str, retry_after: float | None = None):
+        super().__init__(f"HTTP {status}: {body[:300]}")
+        self.status, self.body, self.retry_after = status, body, retry_after
+
+
+def split_tokens(total: int, n: int) -> list:
+    """`total` split into n integers summing to it (remainder to the first ones)."""
+    q, r = divmod(int(total), max(n, 1))
+    return [q + (1 if i < r else 0) for i in range(n)]
+
+
+class ChatClient:
+    """OpenAI-compatible `/v1/chat/completions` client (see the module docstring for the policies)."""
+
+    def __init__(self, base_url: str, model: str, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
+                 max_retries: int = 4, backoff: float = 0.5, backoff_max: float = 8.0, max_concurrency: int = 8,
+                 temperature: float = 0.7, max_tokens: int = 256, use_n: bool | None = None,
+                 structured: bool | None = None, max_consecutive_failures: int = 16, extra_body: dict | None = None):
+        url = urllib.parse.urlsplit(base_url.rstrip("/"))
+        if url.scheme not in ("http", "https") or not url.hostname:
+            raise ValueError(f"base_url must be http(s)://host[:port][/v1], got {base_url!r}")
+        path = url.path or ""
+        if not path.endswith("/v1"):
+            path = path + "/v1"
+        self.scheme, self.host, self.port = url.scheme, url.hostname, url.port
+        self.path = path + "/chat/completions"
+        self.base_url, self.model = base_url, model
+        self.api_key = os.environ.get(api_key_env, "") if api_key_env else ""
+        self.timeout, self.max_retries, self.backoff, self.backoff_max = timeout, max_retries, backoff, backoff_max
+        self.max_concurrency = max(int(max_concurrency), 1)
+        self.temperature, self.max_tokens = temperature, max_tokens
+        self.extra_body = dict(extra_body or {})
+        self.use_n = use_n          # None: not known yet (auto-detect)
+        self.structured = structured
+        self.max_consecutive_failures = max_consecutive_failures
+        self._lock = threading.Lock()
+        self._consecutive_failures = 0
+        self._http = threading.BoundedSemaphore(self.max_concurrency)
+        self._calls_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-call")
+        self._sub_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-req")
+        self.stats = {"http_requests": 0, "retries": 0, "failed_requests": 0}
+
+    def params(self) -> dict:
+        """The sampling parameters that define a request (part of the record key)."""
+        return {"temperature": self.temperature, "max_tokens": self.max_tokens, **self.extra_body}
+
+    # ---- one HTTP request ------------------------------------------------------------------------------
+    def _post(self, body: dict) -> dict:
+        conn_cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
+        headers = {"Content-Type": "application/json"}
+        if self.api_key:
+            headers["Authorization"] = f"Bearer {self.api_key}"
+        data = json.dumps(body).encode()
+        with self._http:
+            with self._lock:
+                self.stats["http_requests"] += 1
+            conn = conn_cls(self.host, self.port, timeout=self.timeout)
+            try:
+                conn.request("POST", self.path, body=data, headers=headers)
+                resp = conn.getresponse()
+                text = resp.read().decode("utf-8", "replace")
+                if resp.status != 200:
+                    ra = resp.getheader("Retry-After")
+                    try:
+                        ra = float(ra) if ra is not None else None
+                    except ValueError:
+                        ra = None
+                    raise _HTTPError(resp.status, text, ra)
+            finally:
+                conn.close()
+        try:
+            out = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise _HTTPError(200, f"response is not JSON ({e}): {text[:200]}") from None
+        if not isinstance(out, dict) or not isinstance(out.get("choices"), list):
+            raise _HTTPError(200, f"response has no 'choices' list: {text[:200]}")
+        return out
+
+    def _post_retrying(self, body: dict) -> dict:
+        """POST with retries; raises _HTTPError (final status) or OSError/TimeoutError (final transport error)."""
+        attempt = 0
+        while True:
+            try:
+                return self._post(body)
+            except _HTTPError as e:
+                retry = e.status == 429 or e.status >= 500
+                err, wait_hint = e, e.retry_after
+            except (TimeoutError, socket.timeout, ConnectionError, OSError, http.client.HTTPException) as e:
+                retry, err, wait_hint = True, e, None
+            if not retry or attempt >= self.max_retries:
+                raise err
+            wait = min(self.backoff * 2 ** attempt, self.backoff_max)
+            if wait_hint is not None:
+                wait = min(max(wait, wait_hint), self.backoff_max)
+            with self._lock:
+                self.stats["retries"] += 1
+            time.sleep(wait)
+            attempt += 1
+
+    def _body(self, messages, n, seed, structured: bool) -> dict:
+        body = {"model": self.model, "messages": messages, "seed": int(seed), **self.params()}
+        if n > 1:
+            body["n"] = n
+        if structured:
+            body["response_format"] = WAYPOINT_SCHEMA
+        return body
+
+    def _request(self, messages, n: int, seed: int) -> dict:
+        """One response with up to n choices, adapting to the server's support of n and response_format."""
+        while True:
+            structured = self.structured is not False
+            try:
+                out = self._post_retrying(self._body(messages, n, seed, structured))
+            except _HTTPError as e:
+                if e.status in (400, 422):
+                    with self._lock:
+                        if n > 1 and self.use_n is not True:
+                            self.use_n = False
+                            raise _UseSeeds() from None
+                        if structured and self.structured is not True:
+                            self.structured = False
+                            continue
+                raise
+            with self._lock:
+                if structured:
+                    self.structured = True
+                if n > 1:
+                    self.use_n = len(out["choices"]) >= n
+            return out
+
+    # ---- one logical call -------------------------------------------------------------------------------
+    def _one(self, call: Call) -> list:
+        """Raw responses answering `call` (n choices in total where the server gave them)."""
+        n = max(int(call.n), 1)
+        if n > 1 and self.use_n is not False:
+            try:
+                out = self._request(call.messages, n, call.seed)
+                got = len(out["choices"])
+                if got >= n:
+                    return [out]
+                # the server ignored n: top up with seeded single requests
+                rest = list(self._sub_pool.map(lambda i: self._request(call.messages, 1, call.seed + i),
+                                               range(got, n)))
+                return [out] + rest
+            except _UseSeeds:
+                pass
+        if n == 1:
+            return [self._request(call.messages, 1, call.seed)]
+        return list(self._sub_pool.map(lambda i: self._request(call.messages, 1, call.seed + i), range(n)))
+
+    def complete(self, call: Call) -> Completion:
+        n = max(int(call.n), 1)
+        try:
+            responses = self._one(call)
+        except _HTTPError as e:
+            if e.status >= 500 or e.status in (401, 403, 404):
+                raise ProposerUnavailable(f"VLM server {self.base_url} ({self.model}): {e} "
+                                          f"(after {self.max_retries} retries)") from e
+            return self._failed(n, f"http_{e.status}: {e.body[:200]}")
+        except (TimeoutError, socket.timeout) as e:
+            return self._failed(n, f"timeout: {e}")
+        except (ConnectionError, OSError, http.client.HTTPException) as e:
+            raise ProposerUnavailable(f"VLM server {self.base_url} unreachable after {self.max_retries} retries: "
+                                      f"{type(e).__name__}: {e}") from e
+        with self._lock:
+            self._consecutive_failures = 0
+        texts, tokens, p_tot, c_tot, missing = [], [], 0, 0, False
+        for out in responses:
+            choices = out["choices"]
+            usage = out.get("usage") or {}
+            p, c = usage.get("prompt_tokens"), usage.get("completion_tokens")
+            if not isinstance(p, int) or not isinstance(c, int):
+                missing, p, c = True, int(p or 0), int(c or 0)
+            p_tot, c_tot = p_tot + p, c_tot + c
+            tokens += split_tokens(p + c, len(choices))
+            for ch in choices:
+                msg = ch.get("message") or {} if isinstance(ch, dict) else {}
+                content = msg.get("content") if isinstance(msg, dict) else None
+                texts.append(content if isinstance(content, str) else "")
+        texts, tokens = (texts + [""] * n)[:n], (tokens + [0] * n)[:n]
+        return Completion(texts=texts, tokens=tokens, prompt_tokens=p_tot, completion_tokens=c_tot,
+                          usage_missing=missing, responses=responses)
+
+    def _failed(self, n: int, why: str) -> Completion:
+        with self._lock:
+            self.stats["failed_requests"] += 1
+            self._consecutive_failures += 1
+            k = self._consecutive_failures
+        if k >= self.max_consecutive_failures:
+            raise ProposerUnavailable(f"VLM server {self.base_url}: {k} consecutive requests failed; last: {why}")
+        return Completion(texts=[""] * n, tokens=[0] * n, error=why)
+
+    def complete_many(self, calls: list) -> list:
+        """Completions of `calls`, in order, at most `max_concurrency` HTTP requests at a time."""
+        if len(calls) <= 1:
+            return [self.complete(c) for c in calls]
+        return list(self._calls_pool.map(self.complete, calls))
+
+    def close(self) -> None:
+        self._calls_pool.shutdown(wait=False, cancel_futures=True)
+        self._sub_pool.shutdown(wait=False, cancel_futures=True)
+
+
+class _UseSeeds(Exception):
+    """Internal: the server rejected n > 1; send n seeded requests instead."""
