@@ -1,0 +1,88 @@
+"""Check that the built-in default run (`ttsjax run`: the ci subsets, surrogate VLM, Par 3 Ser 2) still gives the
+committed reference results, byte for byte.
+
+    python experiments/check_default_run.py            # run the default, compare with results/reference/default_run/
+    python experiments/check_default_run.py --write    # (re)write the reference from this checkout
+
+The reference was written by this script at the commit before the package layout (issue 11) and is compared
+after every refactor that must not change behaviour. `metrics.json` must match byte for byte; `episodes.parquet`
+must hold an equal table (its bytes are compared too and reported: they also carry the pyarrow version that wrote
+them, so a different pyarrow alone changes them). Exit 0 when identical, 1 otherwise, with what differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference" / "default_run"
+FILES = ("metrics.json", "episodes.parquet")
+
+
+def run_default(out: Path) -> None:
+    """The README's main job, as a user runs it: `ttsjax run` with no options but a results folder."""
+    subprocess.run([sys.executable, "-m", "ttsjax.cli", "run", "--out", str(out), "--quiet"], check=True,
+                   stdout=subprocess.DEVNULL)
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def same(a, b) -> bool:
+    """Exact equality of two column values (nested lists of numbers), NaN equal to NaN (a no-stop episode's
+    stop position is NaN)."""
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True
+    return type(a) is type(b) and a == b
+
+
+def compare(run: Path, reference: Path = REFERENCE) -> list[str]:
+    """What differs between a run folder and the reference (empty: identical)."""
+    import pyarrow.parquet as pq
+
+    problems = []
+    if (run / "metrics.json").read_bytes() != (reference / "metrics.json").read_bytes():
+        problems.append("metrics.json differs")
+    got, want = pq.read_table(run / "episodes.parquet"), pq.read_table(reference / "episodes.parquet")
+    if got.schema != want.schema:
+        problems.append(f"episodes.parquet: schema {got.schema} != reference {want.schema}")
+    else:
+        cols = [c for c in want.column_names if not same(got[c].to_pylist(), want[c].to_pylist())]
+        if cols:
+            problems.append(f"episodes.parquet: columns {cols} differ")
+    return problems
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--write", action="store_true", help="write the reference from this checkout")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        run_default(out)
+        if args.write:
+            REFERENCE.mkdir(parents=True, exist_ok=True)
+            for f in FILES + ("config.json",):
+                shutil.copyfile(out / f, REFERENCE / f)
+            print(f"wrote the reference to {REFERENCE}")
+            return 0
+        problems = compare(out)
+        for f in FILES:
+            mine, ref = sha256(out / f), sha256(REFERENCE / f)
+            print(f"{f}: sha256 {mine[:16]} " + ("= reference" if mine == ref else f"!= reference {ref[:16]}"))
+    for p in problems:
+        print("DIFFERS:", p)
+    print("identical to the reference" if not problems else "NOT identical to the reference")
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

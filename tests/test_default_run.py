@@ -1,0 +1,68 @@
+"""The built-in default run (`ttsjax run`) against the reference committed before the package layout
+(results/reference/default_run/, written by experiments/check_default_run.py at the commit before it).
+
+The byte-for-byte check is the script (`python experiments/check_default_run.py`); here the discrete outcomes
+must be exactly the reference's and the floats within 1e-9 relative, so a refactor that changes behaviour fails
+the suite while a different CPU's last-ulp rounding alone would not.
+"""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from ttsjax import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+REF = ROOT / "results" / "reference" / "default_run"
+DISCRETE = ("episode_id", "split", "difficulty", "success", "oracle_success", "stopped_early", "collision",
+            "termination", "tokens", "decisions", "stop_index")
+
+
+def _check_script():
+    spec = importlib.util.spec_from_file_location("check_default_run", ROOT / "experiments/check_default_run.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _close(a, b) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+    return a == b
+
+
+def test_default_run_matches_the_reference(tmp_path):
+    out = tmp_path / "run"
+    assert cli.main(["run", "--out", str(out), "--quiet"]) == 0
+    got, want = pq.read_table(out / "episodes.parquet"), pq.read_table(REF / "episodes.parquet")
+    assert got.schema == want.schema
+    for col in DISCRETE:
+        assert got[col].to_pylist() == want[col].to_pylist(), col
+    for col in set(want.column_names) - set(DISCRETE):
+        assert _close(got[col].to_pylist(), want[col].to_pylist()), col
+    assert _close(json.loads((out / "metrics.json").read_text()), json.loads((REF / "metrics.json").read_text()))
+
+
+def test_the_check_script_sees_a_changed_value(tmp_path):
+    import pyarrow as pa
+
+    check = _check_script()
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_bytes((REF / "metrics.json").read_bytes())
+    table = pq.read_table(REF / "episodes.parquet")
+    pq.write_table(table, run / "episodes.parquet")
+    assert check.compare(run, REF) == []                      # same values (NaN stop positions included)
+    ne = table["ne"].to_pylist()
+    ne[3] += 1e-6
+    pq.write_table(table.set_column(table.column_names.index("ne"), "ne", pa.array(ne)), run / "episodes.parquet")
+    assert check.compare(run, REF) == ["episodes.parquet: columns ['ne'] differ"]
+    (run / "metrics.json").write_text((REF / "metrics.json").read_text().replace("25.0", "25.00", 1))
+    assert "metrics.json differs" in check.compare(run, REF)
