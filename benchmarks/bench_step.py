@@ -49,19 +49,19 @@ def main():
         cfg = EV.EvalConfig(batch_size=b, engine=engine, resolution=args.resolution, p_max=3, s_max=2)
         ev = EV.Evaluator(cfg)
         params = ev.default_params()
-        pads = ev._pads(eps)
-        items = [ev._slot_item(e, i, pads) for i, e in enumerate(eps)]
+        pads = ev.env.pads(eps)
+        items = [ev.env.load(e, i, pads) for i, e in enumerate(eps)]
         stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
         batch = stack(items)
-        state = stack([ev._init_one(it, 0, i) for i, it in enumerate(items)])
+        state = stack([ev.env.init(it, 0, i) for i, it in enumerate(items)])
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
-        decide = jax.jit(jax.vmap(ev._decide_one, in_axes=(0, 0, 0, None)))
-        obs, c_obs, t_obs = timed(lambda: ev._observe_jit(batch, state), args.repeats)
+        decide = jax.jit(jax.vmap(ev.env.decide, in_axes=(0, 0, 0, None)))
+        obs, c_obs, t_obs = timed(lambda: ev.observe(batch, state), args.repeats)
         dec, c_dec, t_dec = timed(lambda: decide(keys[:, 1], batch, obs, params), args.repeats)
         stacked, slot_config = EV.stack_params([params]), np.zeros(b, np.int32)
         per_slot = EV.take_params(stacked, slot_config)
-        _, c_act, t_act = timed(lambda: ev._act_jit(keys[:, 2], batch, state, obs, dec, per_slot), args.repeats)
-        _, c_step, t_step = timed(lambda: ev._step(batch, state, stacked, slot_config), args.repeats)
+        _, c_act, t_act = timed(lambda: ev.act(keys[:, 2], batch, state, obs, dec, per_slot), args.repeats)
+        _, c_step, t_step = timed(lambda: ev.step(batch, state, stacked, slot_config), args.repeats)
         row = {"engine": engine, "B": b, "resolution": args.resolution, "physics_steps": ev.n_steps,
                "observe_s": t_obs, "decide_s": t_dec, "act_s": t_act, "fused_step_s": t_step,
                "first_call_s": {"observe": c_obs, "decide": c_dec, "act": c_act, "fused_step": c_step},

@@ -34,13 +34,13 @@ def candidate_figure(episode, out: Path, n: int = 100, seed: int = 0) -> dict:
     for k, safety in enumerate(("paper", "corridor")):
         ev = EV.Evaluator(EV.EvalConfig(p_max=n, s_max=1, safety=safety, engine="rigid", resolution=32,
                                         batch_size=1))
-        pads = ev._pads([episode])
-        item = ev._slot_item(episode, 0, pads)
+        pads = ev.env.pads([episode])
+        item = ev.env.load(episode, 0, pads)
         batch = jax.tree.map(lambda a: a[None], item)
-        state = jax.tree.map(lambda a: a[None], ev._init_one(item, seed, 0))
-        obs = ev._observe_jit(batch, state)
+        state = jax.tree.map(lambda a: a[None], ev.env.init(item, seed, 0))
+        obs = ev.observe(batch, state)
         params = ev.default_params(n, 1)
-        dec = jax.jit(jax.vmap(ev._decide_one, in_axes=(0, 0, 0, None)))(
+        dec = jax.jit(jax.vmap(ev.env.decide, in_axes=(0, 0, 0, None)))(
             jax.random.split(jax.random.PRNGKey(seed), 1), batch, obs, params)
         cands = np.asarray(dec.candidates[0, 0])
         chosen = int(dec.chosen[0])

@@ -3,8 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from ttsjax.policy.proposers import HINT_CRUISE, HINT_LANDING, HINT_LEFT, HINT_NONE, HINT_RIGHT, HINT_TAKEOFF
 from ttsjax.sim import assistant, collision, depth, detector
+from ttsjax.sim.assistant import HINT_CRUISE, HINT_LANDING, HINT_LEFT, HINT_NONE, HINT_RIGHT, HINT_TAKEOFF
 from ttsjax.world.scene import Geoms
 
 

@@ -54,7 +54,7 @@ def test_batch_propose_and_refine(tmp_path):
         png = base64.b64decode(user[2]["image_url"]["url"].split(",", 1)[1])
         assert png.startswith(b"\x89PNG") and "Safety notice" in user[0]["text"] and "cruise" in user[0]["text"]
         for b in (0, 2):
-            seed = prop._seed(obs["episode_id"][b], int(obs["step"][b]), 0, 0)
+            seed = prop.request_seed(obs["episode_id"][b], int(obs["step"][b]), 0, 0)
             for i in range(3):
                 assert cands[b, i] == pytest.approx(_expected(seed, i, obs, b), abs=1e-4)
             assert tok[b].sum() == 120
@@ -87,7 +87,7 @@ def test_malformed_and_out_of_range_replies_fall_back_and_count():
 
     with ScriptedServer(reply=reply, supports_n=False) as s:
         prop = OpenAIProposer(s.url, "m", image_source="depth", **FAST)
-        base["seed"] = prop._seed("ts-00001", 0, 0, 0)
+        base["seed"] = prop.request_seed("ts-00001", 0, 0, 0)
         pos, yaw = obs["position"][0], obs["yaw"][0]
         cands, _ = prop.propose_batch(obs, 3)
         assert np.array_equal(cands[0, 0], pos) and np.array_equal(cands[0, 1], pos)   # hover fallback

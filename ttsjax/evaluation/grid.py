@@ -125,11 +125,11 @@ class ScoreGrid:
 
     def _decide_batch(self, pool, ep_idx, state, base: EvalParams, weights, alpha):
         """Observe and propose once per node; the choice under every configuration: (B, C)."""
-        ev = self.ev
+        env = self.ev.env
         eps = jax.tree.map(lambda x: x[ep_idx], pool)
-        state, keys = ev._split_keys(state)
-        obs = ev._observe(eps, state)
-        dec = jax.vmap(ev._decide_one)(keys[:, 1], eps, obs, self._per_slot(base, ep_idx.shape[0]))
+        state, keys = env.split_keys(state)
+        obs = env.observe(eps, state)
+        dec = jax.vmap(env.decide)(keys[:, 1], eps, obs, self._per_slot(base, ep_idx.shape[0]))
         final = dec.candidates[:, -1]
         length, finite = scoring.step_length(final, obs.position)
 
@@ -142,9 +142,8 @@ class ScoreGrid:
         return state, keys[:, 2], obs.position, final, choice, dec.tokens
 
     def _act_batch(self, pool, ep_idx, state, keys, position, waypoint, tokens, base: EvalParams):
-        ev = self.ev
         eps = jax.tree.map(lambda x: x[ep_idx], pool)
-        return ev._act(keys, eps, state, _Position(position), _Choice(waypoint, tokens),
+        return self.ev.env.act(keys, eps, state, _Position(position), _Choice(waypoint, tokens),
                        self._per_slot(base, ep_idx.shape[0]))
 
     def run(self, episodes: Sequence[Episode], base: EvalParams, weights, alpha, seed: int = 0,
@@ -168,10 +167,10 @@ class ScoreGrid:
             return GridResult([[] for _ in range(n_cfg)], 0, 0, 0, 0.0)
         indices = list(range(n_eps)) if indices is None else list(indices)
         t0 = time.perf_counter()
-        pads = ev._pads(episodes)
-        items = [ev._slot_item(e, i, pads) for i, e in enumerate(episodes)]
+        pads = ev.env.pads(episodes)
+        items = [ev.env.load(e, i, pads) for i, e in enumerate(episodes)]
         pool = jax.tree.map(lambda *a: jnp.stack(a), *items)
-        init = [jax.device_get(ev._init_one(it, seed, indices[i])) for i, it in enumerate(items)]
+        init = [jax.device_get(ev.env.init(it, seed, indices[i])) for i, it in enumerate(items)]
         states = _Arena(init[0])
         states.add(jax.tree.map(lambda *a: np.stack(a), *init))
         node_ep = list(range(n_eps))

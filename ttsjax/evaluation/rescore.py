@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
 
-from ttsjax.evaluation.loop import _bucket, bearing_direction
+from ttsjax.evaluation.env import bearing_direction, bucket_size
 from ttsjax.policy import scoring
 from ttsjax.sim import collision
 from ttsjax.sim import depth as depth_lib
@@ -67,7 +67,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     n = first["candidates"].shape[1]
     valid = np.arange(n) < par
     pad = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
-    pad = _bucket(pad, 256)
+    pad = bucket_size(pad, 256)
     depth_fn = jax.jit(jax.vmap(depth_lib.make_depth_fn("jax", resolution)))
     frames = jax.jit(jax.vmap(depth_lib.camera_frames))
     select = jax.jit(scoring.select, static_argnames=("safety", "goal_mode"))

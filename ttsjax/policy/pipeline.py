@@ -39,7 +39,7 @@ class PipelineConfig:
     def __post_init__(self):
         if self.p_max < 1 or self.s_max < 1:
             raise ValueError(f"p_max and s_max must be >= 1, got {self.p_max}, {self.s_max}")
-        scoring._check_modes(self.safety, self.goal_mode)
+        scoring.check_modes(self.safety, self.goal_mode)
 
 
 @struct.dataclass

@@ -21,11 +21,17 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ttsjax.policy.scoring import clean_depth, project_points
-
-# Assistant stage hints (the baseline's L1 assistant vocabulary).
-HINTS = ("none", "take off", "landing", "left", "right", "cruise")
-HINT_NONE, HINT_TAKEOFF, HINT_LANDING, HINT_LEFT, HINT_RIGHT, HINT_CRUISE = range(6)
+# The hint vocabulary is the assistant's; re-exported here because an Observation carries it.
+from ttsjax.sim.assistant import (  # noqa: F401
+    HINT_CRUISE,
+    HINT_LANDING,
+    HINT_LEFT,
+    HINT_NONE,
+    HINT_RIGHT,
+    HINT_TAKEOFF,
+    HINTS,
+)
+from ttsjax.sim.views import clean_depth, project_points
 
 
 @struct.dataclass
@@ -33,7 +39,7 @@ class Observation:
     """What the UAV observes at one decision (one episode; batch axes are added by vmap).
 
     position (3,) m; yaw () rad; depth (K, H, W) m; cam_pos (K, 3); cam_mat (K, 3, 3) camera-to-world;
-    fovy () degrees; step () int decision index; hint () int index into HINTS;
+    fovy () degrees; step () int decision index; hint () int index into `ttsjax.sim.assistant.HINTS`;
     bearing (3,) unit world direction of the instruction's initial bearing (from the start pose);
     instruction (L,) int32 token ids of the instruction text (`ttsjax.world.text.encode`), or None.
     """
@@ -328,23 +334,3 @@ class HostProposer(Protocol):
     def propose_batch(self, obs: dict, n: int) -> tuple[Any, Any]: ...
 
     def refine_batch(self, obs: dict, candidates, round_index: int) -> tuple[Any, Any]: ...
-
-
-def _cma(greedy: bool):
-    def make(**kwargs):
-        from ttsjax.policy.learned.proposer import CMAProposer  # lazy: learned -> assistant -> proposers
-
-        return CMAProposer(greedy=greedy, **kwargs)
-
-    return make
-
-
-PROPOSERS = {"surrogate": SurrogateVLM, "random": RandomProposer, "fixed": FixedActionProposer,
-             "straight": StraightToGoal, "cma": _cma(greedy=False), "cma_greedy": _cma(greedy=True)}
-
-
-def make_proposer(name: str, **kwargs):
-    """A proposer by registry name; unknown names list the valid ones."""
-    if name not in PROPOSERS:
-        raise KeyError(f"unknown proposer {name!r}; valid: {sorted(PROPOSERS)}")
-    return PROPOSERS[name](**kwargs)

@@ -42,6 +42,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ttsjax.sim.views import clean_depth, project_points, roi_mask, safe_norm
+
 SAFETY_MODES = ("paper", "corridor", "geometric")
 GOAL_MODES = ("oracle", "bearing", "estimate")
 DEFAULT_WEIGHTS = (0.5, 0.3, 0.2)
@@ -69,31 +71,12 @@ class Selection:
     scores: ScoreTerms
 
 
-def _check_modes(safety: str, goal_mode: str) -> None:
+def check_modes(safety: str, goal_mode: str) -> None:
+    """Raise a ValueError naming the valid modes for an unknown safety or goal mode."""
     if safety not in SAFETY_MODES:
         raise ValueError(f"unknown safety mode {safety!r}; valid: {SAFETY_MODES}")
     if goal_mode not in GOAL_MODES:
         raise ValueError(f"unknown goal_mode {goal_mode!r}; valid: {GOAL_MODES}")
-
-
-def clean_depth(depth: jax.Array, max_depth: float | jax.Array = 100.0) -> jax.Array:
-    """NaN and negatives -> 0 m, +inf and beyond max_depth -> max_depth."""
-    depth = jnp.where(jnp.isnan(depth), 0.0, depth)
-    return jnp.clip(depth, 0.0, max_depth)
-
-
-def roi_mask(height: int, width: int, roi: jax.Array) -> jax.Array:
-    """(..., H, W) bool: pixels whose centre lies in the central `roi` fraction of both axes.
-
-    For H = W = 256 and roi = 0.5 this is exactly rows and columns 64..191 (the baseline's central 128 x 128).
-    The centre pixel(s) are always included, so a tiny roi still reads something.
-    """
-    roi = jnp.asarray(roi)[..., None, None]
-    u = (jnp.arange(height) + 0.5) / height - 0.5
-    v = (jnp.arange(width) + 0.5) / width - 0.5
-    half_h = jnp.maximum(roi / 2, 0.5 / height + 1e-9)
-    half_w = jnp.maximum(roi / 2, 0.5 / width + 1e-9)
-    return (jnp.abs(u)[:, None] < half_h) & (jnp.abs(v)[None, :] < half_w)
 
 
 def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 100.0) -> jax.Array:
@@ -107,28 +90,6 @@ def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 1
     outside = jnp.where(roi_mask(h, w, roi), 0.0, max_depth).astype(depth.dtype)[..., None, :, :]
     m = jnp.min(jnp.min(jnp.maximum(depth, outside), axis=-1), axis=(-2, -1))
     return jnp.where(jnp.isnan(m), 0.0, jnp.clip(m, 0.0, max_depth))
-
-
-def project_points(points, cam_pos, cam_mat, fovy, height: int, width: int):
-    """Project world points `(..., 3)` into K pinhole views.
-
-    cam_pos (K, 3), cam_mat (K, 3, 3) camera-to-world (MuJoCo: looks along -z, +x right, +y up), fovy (K,) or
-    scalar vertical field of view in degrees. Returns `row, col` (..., K) int32 (clipped into the image),
-    `seen` (..., K) bool (in front of the camera and inside the image) and `dist` (..., K) the distance from
-    each camera to the point, i.e. the perspective depth the point would have in that view.
-    """
-    k = cam_pos.shape[0]
-    rel = points[..., None, :] - cam_pos                                        # (..., K, 3)
-    local = jnp.einsum("...kj,kji->...ki", rel, cam_mat)                        # R^T (q - c)
-    forward = -local[..., 2]
-    tan_half = jnp.tan(jnp.deg2rad(jnp.broadcast_to(jnp.asarray(fovy, jnp.float32), (k,))) / 2)
-    safe_fwd = jnp.where(forward > _EPS, forward, 1.0)
-    x = local[..., 0] / safe_fwd / (tan_half * (width / height))               # in [-1, 1] inside the image
-    y = local[..., 1] / safe_fwd / tan_half
-    col = jnp.floor((x + 1) / 2 * width).astype(jnp.int32)
-    row = jnp.floor((1 - y) / 2 * height).astype(jnp.int32)
-    seen = (forward > _EPS) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    return jnp.clip(row, 0, height - 1), jnp.clip(col, 0, width - 1), seen, _safe_norm(rel)
 
 
 def corridor_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, *, samples: int = 16,
@@ -193,7 +154,7 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
     Returns:
       ScoreTerms with fields (..., N).
     """
-    _check_modes(safety, goal_mode)
+    check_modes(safety, goal_mode)
     candidates = jnp.asarray(candidates, jnp.float32)
     position = jnp.asarray(position, jnp.float32)
     goal = jnp.asarray(goal, jnp.float32)
@@ -210,7 +171,7 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
     v_cand = jnp.where(finite[..., None], cand - pos[..., None, :], 0.0)
     v_tar = goal if goal_mode == "bearing" else goal - pos
     v_tar = jnp.where(jnp.all(jnp.isfinite(v_tar), -1, keepdims=True), v_tar, 0.0)
-    tar_len = _safe_norm(v_tar)
+    tar_len = safe_norm(v_tar)
     cos = jnp.sum(v_cand * v_tar[..., None, :], -1) / jnp.maximum(length * tar_len[..., None], _EPS)
     usable = (length > _EPS) & (tar_len[..., None] > _EPS)
     alignment = jnp.where(usable, (jnp.clip(cos, -1.0, 1.0) + 1) / 2, 0.5)
@@ -262,7 +223,7 @@ def step_length(candidates, position):
     finite = jnp.all(jnp.isfinite(candidates), -1) & jnp.all(jnp.isfinite(position), -1)[..., None]
     cand = jnp.where(finite[..., None], candidates, 0.0)
     pos = jnp.where(jnp.isfinite(position), position, 0.0)
-    return _safe_norm(jnp.where(finite[..., None], cand - pos[..., None, :], 0.0)), finite
+    return safe_norm(jnp.where(finite[..., None], cand - pos[..., None, :], 0.0)), finite
 
 
 def combine(safety_term, alignment, length, finite, weights, alpha):
@@ -278,11 +239,6 @@ def combine(safety_term, alignment, length, finite, weights, alpha):
     finite = jnp.broadcast_to(finite, shape)
     total = jnp.where(finite & jnp.isfinite(total), jnp.broadcast_to(total, shape), INVALID_SCORE)
     return total, progress
-
-
-def _safe_norm(v):
-    sq = jnp.sum(v * v, -1)
-    return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
 
 def select(candidates, position, goal, depth=None, *, valid=None, **kwargs) -> Selection:

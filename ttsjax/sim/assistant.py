@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ttsjax.policy.proposers import HINT_CRUISE, HINT_LANDING, HINT_LEFT, HINT_NONE, HINT_RIGHT, HINT_TAKEOFF
-from ttsjax.policy.scoring import clean_depth, roi_mask
+from ttsjax.sim.views import clean_depth, roi_mask
 
+# The hint vocabulary (the baseline's L1 assistant): an observation's `hint` is an index into HINTS.
+HINTS = ("none", "take off", "landing", "left", "right", "cruise")
+HINT_NONE, HINT_TAKEOFF, HINT_LANDING, HINT_LEFT, HINT_RIGHT, HINT_CRUISE = range(6)
 LEVELS = ("L1", "L2", "L3", "none")
 
 
@@ -65,7 +67,7 @@ def _depth_hint(depth):
 
 def stage_hint(level: str, position, yaw, step, path, path_valid, depth, *, lookahead=10.0,
                trigger_distance=15.0):
-    """The hint (int index into `proposers.HINTS`) for one episode at one decision.
+    """The hint (int index into `HINTS`) for one episode at one decision.
 
     position (3,), yaw (), step () int, path (P, 3) padded reference path with path_valid (P,) bool,
     depth (K, H, W). `level` is static: one of LEVELS.

@@ -13,8 +13,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ttsjax.policy.scoring import project_points
 from ttsjax.sim.depth import ray_distance
+from ttsjax.sim.views import project_points
 
 STOP_VIEWS = (0, 4)  # front, down
 

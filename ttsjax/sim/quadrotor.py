@@ -262,10 +262,3 @@ def mix(params: QuadParams, thrust, roll_pitch_torque, yaw_torque) -> jnp.ndarra
     scale = jnp.clip(jnp.min(jnp.where(jnp.abs(f_yaw) > 1e-9, room / jnp.maximum(jnp.abs(f_yaw), 1e-9), 1.0)),
                      0.0, 1.0)
     return jnp.clip(f_base + scale * f_yaw, 0.0, params.max_thrust)
-
-
-def make_flight(*args, **kwargs):
-    """`ttsjax.sim.flight.make_flight` (re-exported here, where the architecture notes list it)."""
-    from ttsjax.sim.flight import make_flight as _make_flight
-
-    return _make_flight(*args, **kwargs)

@@ -535,10 +535,10 @@ def _combination_problems(settings: dict) -> list[str]:
 
 @functools.lru_cache(maxsize=8)
 def _proposer_problem(name: str) -> str | None:
-    from ttsjax.policy import proposers
+    from ttsjax.policy import registry
 
     try:
-        proposers.make_proposer(name)
+        registry.make_proposer(name)
     except Exception as e:  # noqa: BLE001 - e.g. a missing checkpoint; reported as the reason
         return f"proposer {name!r} cannot be built: {e}"
     return None

@@ -23,10 +23,10 @@ import weakref
 
 import numpy as np
 
-from ttsjax.policy.proposers import HINTS
 from ttsjax.policy.vlm import parse, prompts, store
 from ttsjax.policy.vlm.client import Call, ChatClient, Completion
 from ttsjax.sim import render
+from ttsjax.sim.assistant import HINTS
 from ttsjax.world import episodes as episodes_lib
 
 IMAGE_SOURCES = ("auto", "rgb", "depth")
@@ -106,7 +106,8 @@ class _VLMProposer:
                 self._pngs(obs, b), self.safety_notice)
         return self._first[key]
 
-    def _seed(self, eid: str, step: int, round_index: int, index: int) -> int:
+    def request_seed(self, eid: str, step: int, round_index: int, index: int) -> int:
+        """The sampling seed of one request: fixed by (proposer seed, episode, decision, round, call index)."""
         h = hashlib.sha256(f"{self.seed}|{eid}|{step}|{round_index}|{index}".encode()).digest()
         return int.from_bytes(h[:4], "big") & 0x3FFFFFFF
 
@@ -140,7 +141,7 @@ class _VLMProposer:
         calls = []
         for b in active:
             eid, step = obs["episode_id"][b], int(obs["step"][b])
-            calls.append(Call(self._first_messages(obs, b), n=n, seed=self._seed(eid, step, 0, 0),
+            calls.append(Call(self._first_messages(obs, b), n=n, seed=self.request_seed(eid, step, 0, 0),
                               meta={"episode_id": eid, "step": step, "phase": "propose", "round": 0, "slot": b,
                                     "index": 0}))
         for b, comp in zip(active, self._answer(calls), strict=True):
@@ -166,7 +167,7 @@ class _VLMProposer:
             for i in range(n):
                 plan = prompts.world_to_body(cands_in[b, i], pos[b], yaw)
                 calls.append(Call(prompts.refine_messages(first, plan), n=1,
-                                  seed=self._seed(eid, step, round_index, i),
+                                  seed=self.request_seed(eid, step, round_index, i),
                                   meta={"episode_id": eid, "step": step, "phase": "refine", "round": int(round_index),
                                         "slot": b, "index": i}))
                 where.append((b, i))

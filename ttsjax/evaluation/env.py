@@ -1,0 +1,269 @@
+"""The decision environment, stateless in the waymax style: every method is a pure function of its arguments
+(the environment holds only the static pieces built from the config: the flight function, the depth caster,
+the proposer), so the evaluator, the score grid, benchmarks and figures compose the same steps.
+
+    env = Environment(config, quad, proposer)
+    state = env.init(ep, seed, index)                       # one episode's LoopState
+    obs = env.observe(eps, state)                           # batch: depth views, hint
+    decision = jax.vmap(env.decide)(keys, eps, obs, params) # one episode: Explore -> Refine -> Select
+    state, end_position, stop = env.act(keys, eps, state, obs, decision, params)   # batch: fly, detect, end
+
+`observe` and `act` take a leading batch axis B (they choose `lax.map` or `vmap` per piece); `decide` and
+`init` are single-episode. The termination rules `act` applies are documented in `ttsjax.evaluation.loop`.
+The one stateful piece is the MuJoCo C depth backend's scene table, filled by `load`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation.settings import (
+    T_COLLISION,
+    T_MAX_STEPS,
+    T_NO_PROGRESS,
+    T_SUCCESS,
+    TERM_RUNNING,
+    EvalConfig,
+    EvalParams,
+)
+from ttsjax.policy import pipeline, proposers
+from ttsjax.policy.scoring import noisy_goal
+from ttsjax.sim import assistant, collision, detector, flight
+from ttsjax.sim import depth as depth_lib
+from ttsjax.sim.quadrotor import QuadParams
+from ttsjax.world import maps, objects, text
+from ttsjax.world.episodes import Episode, episode_bearing
+from ttsjax.world.scene import Geoms
+
+
+@struct.dataclass
+class EpisodeArrays:
+    """One episode on the device. geoms (G): target, distractors, then the map; owner (G,) -1 map, 0 target,
+    d >= 1 distractor d; target (3,) centre; distractors (D, 3) centres, distractor_valid (D,);
+    ref_path (P, 3), ref_valid (P,); bearing (3,) world direction of the instruction's bearing;
+    start (); host_id () int32 index for the host depth backend; instruction (L,) int32 token ids;
+    real () False for batch padding."""
+
+    geoms: collision.DeviceGeoms
+    owner: jax.Array
+    target: jax.Array
+    distractors: jax.Array
+    distractor_valid: jax.Array
+    ref_path: jax.Array
+    ref_valid: jax.Array
+    bearing: jax.Array
+    start: flight.UAVState
+    host_id: jax.Array
+    instruction: jax.Array
+    real: jax.Array
+
+
+@struct.dataclass
+class LoopState:
+    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS."""
+
+    uav: flight.UAVState
+    step: jax.Array
+    active: jax.Array
+    termination: jax.Array
+    stop_index: jax.Array
+    stop_position: jax.Array
+    collision: jax.Array
+    tokens: jax.Array
+    dist_history: jax.Array
+    key: jax.Array
+
+
+@struct.dataclass
+class StepLog:
+    """What one decision logs per episode (batched): active before it, where it was taken, the decision,
+    where the UAV ended, whether it stopped."""
+
+    active: jax.Array
+    position: jax.Array
+    decision: pipeline.DecisionRecord
+    end_position: jax.Array
+    stop: jax.Array
+
+
+def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
+    """Host -> device form of one episode."""
+    parts = [ep.target.geoms("target")] + [d.geoms("distractor") for d in ep.distractors]
+    geoms = Geoms.concatenate(parts + [maps.load_map(ep.scene).geoms])
+    owner = np.full(pad_geoms, -1, np.int32)        # -1: the map (and padding)
+    start = 0
+    for i, g in enumerate(parts):                   # 0: the target, d >= 1: distractor d
+        owner[start:start + len(g)] = i
+        start += len(g)
+    dmax = config.max_distractors
+    dist = np.zeros((dmax, 3), np.float32)
+    dvalid = np.zeros(dmax, bool)
+    for i, d in enumerate(ep.distractors[:dmax]):
+        dist[i] = objects.object_centre(d.type, d.pos)
+        dvalid[i] = True
+    p = ep.reference_path
+    pmax = bucket_size(len(p), config.path_bucket)
+    ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
+    bearing = bearing_direction(ep)
+    return EpisodeArrays(
+        geoms=collision.to_device_geoms(geoms, pad_geoms), owner=jnp.asarray(owner),
+        target=jnp.asarray(ep.target_position, jnp.float32), distractors=jnp.asarray(dist),
+        distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
+        ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
+        start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
+        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True))
+
+
+def bearing_direction(ep: Episode) -> np.ndarray:
+    """(3,) world unit vector of the instruction's bearing: the start yaw turned by the stated angle (degrees,
+    rounded as the instruction prints it; positive = to the right)."""
+    world_yaw = ep.start_yaw - math.radians(round(episode_bearing(ep)))
+    return np.array([math.cos(world_yaw), math.sin(world_yaw), 0.0], np.float32)
+
+
+def bucket_size(n: int, step: int) -> int:
+    """The padded size for n items: n rounded up to a multiple of `step`, at least `step` (one compiled shape
+    serves every count in a bucket)."""
+    return max(step, -(-n // step) * step)
+
+
+class Environment:
+    """The static pieces of one `EvalConfig` and the pure steps built on them. `proposer` is a JAX-native
+    proposer, or a host proposer (then `decide` is not used: the evaluator calls the host once per round)."""
+
+    def __init__(self, config: EvalConfig, quad: QuadParams, proposer):
+        self.config = config
+        self.quad = quad
+        self.proposer = proposer
+        self.pipe = pipeline.PipelineConfig(config.p_max, config.s_max, config.safety, config.goal_mode)
+        self.n_steps = max(1, int(round(config.decision_time / quad.timestep)))   # physics steps per decision
+        self.fly = flight.make_flight(quad, config.engine, self.n_steps)
+        self.depth_host = None
+        if config.depth_backend == "mujoco":
+            self.depth_host = depth_lib.DepthHost(config.resolution)
+        self.depth_fn = depth_lib.make_depth_fn(config.depth_backend, config.resolution, host=self.depth_host)
+
+    def observe(self, eps: EpisodeArrays, state: LoopState) -> proposers.Observation:
+        """Batch: depth views, then the rest per episode. The JAX caster runs under `lax.map`: its culling
+        loops then stop per episode, not at the batch's slowest (measured ~2x faster than vmap), and an
+        ended episode's slot costs nothing (its views are not used)."""
+        pos, yaw = state.uav.position, state.uav.yaw
+        if self.config.depth_backend == "mujoco":
+            depth = jax.vmap(self.depth_fn)(eps.host_id, pos, yaw)      # one host call for the batch
+        else:
+            res = self.config.resolution
+            blank = jnp.full((5, res, res), 100.0, jnp.float32)
+            depth = jax.lax.map(lambda x: jax.lax.cond(x[3], lambda: self.depth_fn(x[0], x[1], x[2]), lambda: blank),
+                                (eps.geoms, pos, yaw, state.active))
+        return jax.vmap(self._observation_one)(eps, state, depth)
+
+    def _observation_one(self, ep: EpisodeArrays, state: LoopState, depth) -> proposers.Observation:
+        pos, yaw = state.uav.position, state.uav.yaw
+        cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
+        hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth)
+        return proposers.Observation(position=pos, yaw=yaw, depth=depth, cam_pos=cam_pos, cam_mat=cam_mat,
+                                     fovy=jnp.float32(90.0), step=state.step, hint=hint, bearing=ep.bearing,
+                                     instruction=ep.instruction)
+
+    def goal(self, key, ep, obs):
+        """(3,) what the scorer's `goal` means under the static goal mode (see `ttsjax.policy.scoring`)."""
+        if self.config.goal_mode == "bearing":
+            return ep.bearing
+        if self.config.goal_mode == "estimate":
+            return noisy_goal(key, ep.target, obs.position)
+        return ep.target
+
+    def decide(self, key, ep, obs, params: EvalParams):
+        """One episode's decision (`pipeline.DecisionRecord`): Explore (Par calls) -> Refine (Ser - 1 rounds)
+        -> Select, with this episode's `params` (no batch axis)."""
+        k_goal, k_dec = jax.random.split(key)
+        info = proposers.EpisodeInfo(target=ep.target, distractors=ep.distractors,
+                                     distractor_valid=ep.distractor_valid)
+        geoms = ep.geoms if self.config.safety == "geometric" else None
+        return pipeline.explore_refine_select(k_dec, obs, info, self.goal(k_goal, ep, obs), self.proposer,
+                                              params.proposer, params.score, params.par, params.ser, self.pipe,
+                                              geoms=geoms)
+
+    def act(self, keys, eps: EpisodeArrays, state: LoopState, obs, decision, params: EvalParams):
+        """Batch: fly (vmap), check every physics step for a collision (`lax.map`, so the culled loop stops
+        per episode), then the stop detector and the termination rules (vmap). `params` is per slot: every
+        leaf has the batch's leading axis (`take_params`)."""
+        ok = jnp.all(jnp.isfinite(decision.waypoint), axis=-1, keepdims=True)
+        waypoint = jnp.where(ok, decision.waypoint, obs.position)      # an unusable answer: hover in place
+        result = jax.vmap(self.fly)(state.uav, waypoint, params.gains, params.max_speed)
+        positions = jnp.concatenate([obs.position[:, None], result.positions], axis=1)
+        r = self.quad.body_radius
+        hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
+                                                 lambda: jnp.int32(-1)), (eps.geoms, positions, state.active))
+        return jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params)
+
+    def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
+                    params: EvalParams):
+        cfg = self.config
+        collided = hit >= 0
+        end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
+        uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
+        cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
+        target_seen, distractor_seen = detector.detect(
+            ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
+            jnp.float32(90.0), cfg.resolution, cfg.stop_range)
+        k_detect, k_false = jax.random.split(key)
+        detected = target_seen & (jax.random.uniform(k_detect) < params.detect_prob)
+        false_stop = distractor_seen & (jax.random.uniform(k_false) < params.false_stop_prob)
+        stop = ~collided & (detected | false_stop)
+        near = jnp.linalg.norm(end_pos - ep.target) <= M.SUCCESS_RADIUS
+        first_stop = stop & (state.stop_index < 0)
+        stop_index = jnp.where(first_stop, state.step, state.stop_index)
+        stop_position = jnp.where(first_stop, end_pos, state.stop_position)
+        success = first_stop & near
+        dist = jnp.linalg.norm(end_pos - ep.target)
+        w = cfg.no_progress_window
+        step = state.step + 1
+        past = state.dist_history[step % w]
+        no_progress = (step >= w) & (dist >= past)
+        history = state.dist_history.at[step % w].set(dist)
+        term = jnp.where(collided, T_COLLISION, jnp.where(success, T_SUCCESS, jnp.where(
+            no_progress, T_NO_PROGRESS, jnp.where(step >= cfg.max_decisions, T_MAX_STEPS, TERM_RUNNING))))
+        new = LoopState(uav=uav, step=step, active=term == TERM_RUNNING, termination=term, stop_index=stop_index,
+                        stop_position=stop_position,
+                        collision=state.collision | collided, tokens=state.tokens + decision.tokens,
+                        dist_history=history, key=state.key)
+        new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
+        return new, end_pos, stop
+
+    @staticmethod
+    def split_keys(state: LoopState):
+        """Per episode: the carried key for the next decision, and keys for this decision and its flight."""
+        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+        return state.replace(key=keys[:, 0]), keys
+
+    # ---- episodes in and out of slots ---------------------------------------------------------------------
+    def init(self, ep: EpisodeArrays, seed: int, index: int) -> LoopState:
+        """Initial loop state of one episode; its random stream depends only on (seed, episode index)."""
+        dist0 = jnp.linalg.norm(ep.start.qpos[:3] - ep.target)
+        return LoopState(uav=ep.start, step=jnp.int32(0), active=ep.real, termination=jnp.int32(TERM_RUNNING),
+                         stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
+                         collision=jnp.bool_(False), tokens=jnp.int32(0),
+                         dist_history=jnp.full(self.config.no_progress_window, dist0, jnp.float32),
+                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index))
+
+    def pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
+        """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
+        cfg = self.config
+        n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
+        return bucket_size(n_geoms, cfg.geom_bucket), bucket_size(max(len(e.reference_path) for e in episodes),
+                                                          cfg.path_bucket)
+
+    def load(self, ep: Episode, slot: int, pads) -> EpisodeArrays:
+        """Episode `ep` put into batch slot `slot`, padded to `pads` (registered with the host depth backend)."""
+        if self.depth_host is not None:
+            self.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms]))
+        return episode_arrays(ep, slot, dataclasses.replace(self.config, path_bucket=pads[1]), pads[0])
