@@ -259,8 +259,8 @@ class Environment:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
         cfg = self.config
         n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
-        return bucket_size(n_geoms, cfg.geom_bucket), bucket_size(max(len(e.reference_path) for e in episodes),
-                                                          cfg.path_bucket)
+        n_path = max(len(e.reference_path) for e in episodes)
+        return bucket_size(n_geoms, cfg.geom_bucket), bucket_size(n_path, cfg.path_bucket)
 
     def load(self, ep: Episode, slot: int, pads) -> EpisodeArrays:
         """Episode `ep` put into batch slot `slot`, padded to `pads` (registered with the host depth backend)."""

@@ -24,7 +24,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-N_HINTS = 6
+from ttsjax.sim.assistant import HINTS
+
+N_HINTS = len(HINTS)  # the one-hot width of the assistant's hint
 LOG_SCALE_MIN, LOG_SCALE_MAX = math.log(0.05), math.log(20.0)
 
 
