@@ -23,8 +23,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402
 
-from ttsjax.cli import scene as scene_cli  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.sim.export import episode_geoms  # noqa: E402
+from ttsjax.viz.topdown import draw_map  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
 
 
@@ -91,13 +92,13 @@ def trajectory_figure(run_dir: Path, out: Path) -> dict:
     fig, axes = plt.subplots(1, len(cases), figsize=(6 * len(cases), 6))
     for ax, (name, row) in zip(np.atleast_1d(axes), cases.items()):
         ep = by_id[row["episode_id"]]
-        geoms = scene_cli.episode_geoms(ep)
+        geoms = episode_geoms(ep)
         pts = np.concatenate([np.asarray(row["path"]), ep.reference_path, ep.target_position[None]])
         lo, hi = pts[:, :2].min(0) - 25, pts[:, :2].max(0) + 25
         side = (hi - lo).max()
         mid = (lo + hi) / 2
         extent = (mid[0] - side / 2, mid[1] - side / 2, mid[0] + side / 2, mid[1] + side / 2)
-        scene_cli._draw_map(ax, geoms, ep, extent, f"{name}: {ep.episode_id} ({row['termination']})", False)
+        draw_map(ax, geoms, ep, extent, f"{name}: {ep.episode_id} ({row['termination']})", False)
         path = np.asarray(row["path"])
         ax.plot(path[:, 0], path[:, 1], "-o", color="#d62728", ms=2.5, lw=1.4, zorder=8, label="flown")
         wps = np.asarray(row["waypoints"]).reshape(-1, 3)

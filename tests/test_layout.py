@@ -338,7 +338,6 @@ KNOWN = {
         "ttsjax/sweep/__init__.py: ttsjax.evaluation.results._parts",
         "ttsjax/sweep/__init__.py: ttsjax.evaluation.results._jsonable",
         # the map drawing moves to ttsjax.viz under a public name (another change)
-        "experiments/figures.py: ttsjax.cli.scene._draw_map",
         # unit tests of a module's own private helper (the GL context choice, the atomic parquet write, the
         # sweep's done-set): testing them directly is the point
         "tests/test_render.py: ttsjax.sim.render._context_class",
