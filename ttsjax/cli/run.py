@@ -1,0 +1,103 @@
+"""`ttsjax run`: evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2). Its flags are
+generated from `RunOptions`; options -> EvalConfig / EvalParams / config.json is `ttsjax.evaluation.runspec`."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+from pathlib import Path
+
+from ttsjax.cli.common import CliError, add_option_arguments, setup_jax
+from ttsjax.cli.vlm_args import add_vlm_arguments
+from ttsjax.evaluation.options import OPTIONS
+
+
+def add_run_parser(sub) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2)",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_option_arguments(p, [o for o in OPTIONS.values() if o.cli and o.group is None])
+    add_vlm_arguments(p)
+    p.set_defaults(func=cmd_run)
+    return p
+
+
+def _cell(m: dict, key: str) -> str:
+    return "  n/a" if m.get(key) is None else f"{m[key]:5.1f}"
+
+
+def format_table(metrics: dict, splits, label: str) -> str:
+    """The paper's layout: one row, NE / SR / OSR / SPL per split."""
+    head = f"| {'method':<28} |" + "".join(f" {s.upper():>7} NE | {'SR':>5} | {'OSR':>5} | {'SPL':>5} |"
+                                            for s in splits)
+    rule = "|" + "-" * 30 + "|" + "------------|-------|-------|-------|" * len(splits)
+    cells = []
+    for s in splits:
+        m = metrics.get(s.upper()) or metrics.get(s) or {}
+        cells.append(f" {_cell(m, 'NE'):>10} | {_cell(m, 'SR')} | {_cell(m, 'OSR')} | {_cell(m, 'SPL')} |")
+    return "\n".join([head, rule, f"| {label:<28} |" + "".join(cells)])
+
+
+def cmd_run(args) -> int:
+    setup_jax()
+    from ttsjax.evaluation import loop as EV
+    from ttsjax.evaluation import runspec
+    from ttsjax.evaluation.progress import Progress
+    from ttsjax.policy import proposers as P
+
+    splits, eps = runspec.load_episodes(args)
+    try:
+        config = runspec.eval_config(args, len(eps))
+    except (ValueError, KeyError) as e:
+        raise CliError(str(e)) from None
+    problems = runspec.value_problems(args)
+    if problems:
+        raise CliError(problems[0])
+
+    out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    host = None
+    if args.vlm:
+        from ttsjax.policy.vlm.factory import host_proposer
+
+        try:
+            host = host_proposer(args, run_dir=out)
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            raise CliError(str(e)) from None
+    ev = EV.Evaluator(config, host_proposer=host)
+    params = runspec.eval_params(ev, args)
+    run_config = runspec.run_config(args, splits, eps, config, ev, host, params, out)
+    if args.vlm == "openai":
+        from ttsjax.policy.vlm.proposer import estimate_cost
+
+        typical = estimate_cost(len(eps), args.par, args.ser, mean_decisions=20)
+        worst = estimate_cost(len(eps), args.par, args.ser, mean_decisions=args.max_decisions)
+        print(f"estimated cost: {len(eps)} episodes x ~20 decisions (the surrogate's mean; at most "
+              f"{args.max_decisions}): ~{typical['requests']:,.0f} requests, ~{typical['tokens']:,.0f} tokens "
+              f"(at most {worst['requests']:,.0f} requests, {worst['tokens']:,.0f} tokens)", file=sys.stderr)
+    progress = Progress(len(eps), not args.quiet)
+    from ttsjax.evaluation.results import ConfigMismatchError
+
+    try:
+        records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
+                                               resume=args.resume, overwrite=args.overwrite, seed=args.seed,
+                                               progress=progress, evaluator=ev)
+    except (ConfigMismatchError, FileExistsError) as e:
+        progress.close()
+        raise CliError(str(e)) from None
+    except KeyboardInterrupt:
+        progress.close()
+        print(f"\ninterrupted: finished episodes are kept in {out}; continue with --resume", file=sys.stderr)
+        return 130
+    except P.ProposerUnavailable as e:
+        progress.close()
+        print(f"\nthe proposer is unavailable ({e}); finished episodes are kept in {out}; "
+              "continue with --resume", file=sys.stderr)
+        return 3
+    finally:
+        runspec.close_host(host, out)
+    progress.close()
+    label = f"{host.name if host is not None else args.proposer} (Par {args.par}, Ser {args.ser})"
+    print(format_table(metrics, splits, label))
+    print(f"\n{timing['episodes']} episodes in {timing['wall_s']:.1f} s "
+          f"(first decision incl. compile {timing['first_decision_s']:.1f} s); results in {out}/")
+    return 0

@@ -1,0 +1,154 @@
+"""The options of a run, in one place: `RunOptions`, a frozen dataclass whose fields carry each option's kind,
+default, help text, choices, valid range and sweep role. `ttsjax run`'s parser (cli/run.py) and the grid schema
+of `ttsjax sweep` (sweep/spec.py) are both generated from it, so the two cannot drift, and run and sweep share
+one range check (`Option.problem`).
+
+Sweep roles: *static* selects the compiled program; *traced* is a batch axis of one program; *run* needs a
+`run_many` call of its own (the seed); *episodes* chooses the items; *host* configures a real VLM; *sweep* is an
+option of the command itself (--out, --resume, ...), which a grid cannot set.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+KINDS = ("bool", "posint", "int", "float", "weights", "str")
+ROLES = ("static", "traced", "run", "episodes", "host", "sweep")
+
+
+class SettingsError(ValueError):
+    """Settings that cannot make a run (an unknown split, a value out of range): the CLI prints it and exits 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """One option. kind: one of KINDS; nullable: None is its default (the option may be left unset);
+    low / high: the valid interval (None: unbounded), low_open / high_open: whether that end is excluded;
+    cli: whether `ttsjax run` has the flag (p_max, s_max, detect_prob are grid keys only); group: "vlm" for the
+    real-VLM options (their own help section)."""
+
+    name: str
+    kind: str
+    default: Any
+    role: str
+    help: str | None = None
+    choices: tuple | None = None
+    nullable: bool = False
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    cli: bool = True
+    group: str | None = None
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    def problem(self, value, name: str, ranges: bool = True) -> str | None:
+        """What is wrong with a number (or weight triple) of this option, or None; `name` is how the message
+        names it (`--max-speed` or `max_speed`). ranges=False: finiteness (and the weights' sign) only."""
+        if value is None or self.kind not in ("float", "weights"):
+            return None
+        if self.kind == "weights":
+            if not all(math.isfinite(x) and x >= 0 for x in value):
+                return f"{name} must be finite and non-negative, got {list(value)}"
+            return None
+        if not math.isfinite(value):
+            return f"{name} must be finite, got {value}"
+        if not ranges or (self.low is None and self.high is None):
+            return None
+        below = self.low is not None and (value <= self.low if self.low_open else value < self.low)
+        above = self.high is not None and (value >= self.high if self.high_open else value > self.high)
+        if not (below or above):
+            return None
+        if self.high is None and self.low == 0 and self.low_open:
+            return f"{name} must be positive, got {value}"
+        lo, hi = "(" if self.low_open else "[", ")" if self.high_open else "]"
+        return f"{name} must be in {lo}{_num(self.low)}, {_num(self.high)}{hi}, got {value}"
+
+
+def _num(x) -> str:
+    return "inf" if x is None else f"{x:g}"
+
+
+def opt(kind: str, default, role: str, help: str | None = None, **meta):
+    """A `RunOptions` field: its default, with the `Option` metadata (less name, filled in by `options()`)."""
+    assert kind in KINDS and role in ROLES, (kind, role)
+    frozen_default = tuple(default) if isinstance(default, list) else default
+    return dataclasses.field(default=frozen_default, metadata={"option": dict(
+        kind=kind, default=default, role=role, help=help, nullable=default is None, **meta)})
+
+
+POSITIVE = dict(low=0.0, low_open=True)
+PROBABILITY = dict(low=0.0, high=1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunOptions:
+    """The settings of one `ttsjax run` (or one configuration of a sweep), in the parser's order."""
+
+    split: str = opt("str", "ci", "episodes", "split name(s), comma-separated: ts, uo, um, ci_ts, ..., "
+                     "or 'ci' (= ci_ts,ci_uo,ci_um) or 'all' (= ts,uo,um)")
+    episodes: int | None = opt("posint", None, "episodes", "first N episodes of each split")
+    proposer: str = opt("str", "surrogate", "static",
+                        "surrogate, random, fixed, straight, cma (sampled), cma_greedy (docs/learned.md)")
+    par: int = opt("posint", 3, "traced", "parallel candidates N")
+    ser: int = opt("posint", 2, "traced", "serial refinement rounds M (1 = none)")
+    safety: str = opt("str", "paper", "static", "paper, corridor, geometric")
+    goal_mode: str = opt("str", "oracle", "static", "oracle, bearing, estimate")
+    weights: tuple = opt("weights", [0.5, 0.3, 0.2], "traced", "w_obs,w_tar,w_prog")
+    alpha: float = opt("float", 10.0, "traced", "progress scale alpha, metres", **POSITIVE)
+    roi: float = opt("float", 0.5, "traced", "central fraction of each depth view for d_safe",
+                     low=0.0, high=1.0, low_open=True)
+    assistant: str = opt("str", "L1", "static", "L1, L2, L3, none")
+    no_safety_notice: bool = opt("bool", False, "static", "omit the safety notice from the first prompt")
+    reflection: str = opt("str", "helps", "traced", "surrogate refinement regime", choices=("helps", "neutral"))
+    depth_backend: str = opt("str", "jax", "static", "jax or mujoco")
+    resolution: int = opt("posint", 16, "static", "depth view size (square)")
+    engine: str = opt("str", "mjx", "static", "flight physics: mjx (default) or rigid")
+    max_decisions: int = opt("posint", 200, "static")
+    max_speed: float = opt("float", 2.0, "traced", "flight speed cap, m/s", **POSITIVE)
+    decision_time: float = opt("float", 5.0, "static", "seconds flown per decision", **POSITIVE)
+    false_stop_prob: float = opt("float", 0.0, "traced",
+                                 "probability that a visible look-alike distractor triggers a stop", **PROBABILITY)
+    batch_size: int = opt("posint", 64, "static")
+    seed: int = opt("int", 0, "run")
+    out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
+    resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")
+    overwrite: bool = opt("bool", False, "sweep", "replace an existing run in --out")
+    quiet: bool = opt("bool", False, "sweep", "no progress bar")
+    # real VLM (docs/vlm.md)
+    vlm: str | None = opt("str", None, "host", "answer with a real VLM: an OpenAI-compatible server, or a replay "
+                          "of a record", choices=("openai", "replay"), group="vlm")
+    base_url: str = opt("str", "http://127.0.0.1:8000/v1", "host", "server URL, e.g. http://host:8000/v1",
+                        group="vlm")
+    model: str | None = opt("str", None, "host", "model name as the server knows it", group="vlm")
+    api_key_env: str = opt("str", "OPENAI_API_KEY", "host", "environment variable holding the API key", group="vlm")
+    max_concurrency: int = opt("int", 8, "host", "HTTP requests in flight at most", group="vlm")
+    timeout: float = opt("float", 60.0, "host", "socket timeout per request, seconds", group="vlm")
+    max_retries: int = opt("int", 4, "host", "retries on 429/5xx/timeouts/connection errors", group="vlm")
+    temperature: float = opt("float", 0.7, "host", group="vlm")
+    max_tokens: int = opt("int", 256, "host", "completion tokens per reply at most", group="vlm")
+    image_source: str = opt("str", "auto", "host", "rgb (MuJoCo renderer, needs GL), depth (grayscale depth "
+                            "views), auto", choices=("auto", "rgb", "depth"), group="vlm")
+    image_size: int = opt("int", 256, "host", "rendered view size, pixels (square)", group="vlm")
+    record: str | None = opt("str", None, "host", "append every call and reply to this JSONL(.gz) (default with "
+                             "--vlm openai: <run folder>/vlm_calls.jsonl.gz)", group="vlm")
+    replay: str | None = opt("str", None, "host", "record to answer from (--vlm replay)", group="vlm")
+    replay_match: str = opt("str", "request", "host", "request: rebuild requests bit-for-bit; call: match by "
+                            "episode/step/round (no GL)", choices=("request", "call"), group="vlm")
+    # grid keys only: the compiled program's maxima (default: the group's largest par / ser), the detector
+    p_max: int | None = opt("posint", None, "static", cli=False)
+    s_max: int | None = opt("posint", None, "static", cli=False)
+    detect_prob: float | None = opt("float", None, "traced", cli=False, **PROBABILITY)
+
+
+def options() -> dict[str, Option]:
+    """{name: Option} of every `RunOptions` field, in field order."""
+    return {f.name: Option(name=f.name, **f.metadata["option"]) for f in dataclasses.fields(RunOptions)}
+
+
+OPTIONS = options()

@@ -1,0 +1,140 @@
+"""`ttsjax run`'s options -> episodes, `EvalConfig`, `EvalParams` and the config.json dict. `ttsjax run` and
+every configuration of `ttsjax sweep` go through these functions, so a sweep configuration is exactly the run
+of the same settings. `args` is anything with the `RunOptions` attributes (an argparse namespace, a
+`RunOptions`); errors are `SettingsError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+from ttsjax.evaluation.options import OPTIONS, SettingsError
+
+CI_SPLITS = ("ci_ts", "ci_uo", "ci_um")
+SPLIT_ALIASES = {"ci": CI_SPLITS, "all": ("ts", "uo", "um")}
+
+
+def resolve_splits(text: str) -> list[str]:
+    """Split names of a comma-separated --split value, aliases expanded; SettingsError lists the valid ones."""
+    from ttsjax.world import episodes as E
+
+    names: list[str] = []
+    for part in [s.strip() for s in text.split(",") if s.strip()]:
+        names += list(SPLIT_ALIASES.get(part, (part,)))
+    for n in names:
+        if n not in E.SPLITS:
+            raise SettingsError(f"unknown split {n!r}; valid: {', '.join(list(E.SPLITS) + list(SPLIT_ALIASES))}")
+    if not names:
+        raise SettingsError("--split is empty")
+    return names
+
+
+def load_episodes(args) -> tuple[list[str], list]:
+    """(split names, episodes): every split of `args.split`, the first `args.episodes` of each."""
+    from ttsjax.world import episodes as E
+
+    splits = resolve_splits(args.split)
+    eps = []
+    for s in splits:
+        chosen = E.load_split(s)
+        eps += chosen[: args.episodes] if args.episodes else chosen
+    return splits, eps
+
+
+def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None = None):
+    """The static `EvalConfig` of the options (p_max / s_max default to par / ser); its validators raise
+    ValueError (or KeyError) naming the bad value."""
+    from ttsjax.evaluation import loop as EV
+
+    return EV.EvalConfig(
+        proposer=args.proposer, p_max=p_max or args.par, s_max=s_max or args.ser, safety=args.safety,
+        goal_mode=args.goal_mode, assistant=args.assistant, safety_notice=not args.no_safety_notice,
+        depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
+        decision_time=args.decision_time, max_decisions=args.max_decisions,
+        batch_size=min(args.batch_size, max(n_items, 1)))
+
+
+def value_problems(args, cli_names: bool = True) -> list[str]:
+    """Range checks of the numbers (from the `RunOptions` metadata) and combinations no run can make; option
+    names as `--max-speed`, or as grid keys `max_speed`. Runs before anything is built or written."""
+    name = (lambda d: "--" + d.replace("_", "-")) if cli_names else (lambda d: d)
+    out = [p for key, o in OPTIONS.items() if (p := o.problem(getattr(args, key, None), name(key)))]
+    if getattr(args, "vlm", None) is not None and args.safety == "geometric":
+        # the geometric term scores against obstacle geometry, which never reaches a host proposer's step
+        out.append(f"{name('vlm')} cannot be combined with {name('safety')} geometric (a real VLM's candidates "
+                   "are scored without obstacle geometry); use paper or corridor")
+    return out
+
+
+def eval_params(ev, args):
+    """The traced `EvalParams` of the options for evaluator `ev` (reflection regime, score, speed, detector;
+    `args.surrogate` {field: value} and `args.detect_prob` when a sweep sets them)."""
+    import jax.numpy as jnp
+
+    from ttsjax.policy import proposers as P
+
+    params = ev.default_params(args.par, args.ser)
+    prop = params.proposer
+    if args.proposer == "surrogate" and args.reflection == "neutral" and prop is not None:
+        prop = prop.replace(**P.REFLECTION_NEUTRAL)
+    knobs = getattr(args, "surrogate", None) or {}
+    if knobs:
+        prop = prop.replace(**{k: jnp.float32(v) for k, v in knobs.items()})
+    detect = getattr(args, "detect_prob", None)
+    return params.replace(
+        proposer=prop, max_speed=jnp.float32(args.max_speed), false_stop_prob=jnp.float32(args.false_stop_prob),
+        detect_prob=params.detect_prob if detect is None else jnp.float32(detect),
+        score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
+                                   roi=jnp.float32(args.roi)))
+
+
+def checkpoint_info(proposer) -> dict | None:
+    """A learned proposer's checkpoint folder, its model.json and greedy flag (None for other proposers)."""
+    if not hasattr(proposer, "checkpoint_dir"):
+        return None
+    folder = proposer.checkpoint_dir
+    if folder is None:
+        from ttsjax.policy.learned.train import DEFAULT_CHECKPOINT_DIR as folder
+    meta = Path(folder) / "model.json"
+    return {"dir": str(folder), "model": json.loads(meta.read_text()) if meta.exists() else None,
+            "greedy": getattr(proposer, "greedy", None)}
+
+
+def ids_hash(ids) -> str:
+    """16 hex digits naming an ordered list of episode ids."""
+    return hashlib.sha1("\n".join(ids).encode()).hexdigest()[:16]
+
+
+def params_dict(params) -> dict | None:
+    """Scalar proposer knobs for config.json; a learned proposer's network weights are named by its checkpoint."""
+    if params is None or not dataclasses.is_dataclass(params):
+        return None
+    return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
+
+
+def run_config(args, splits, eps, config, ev, host, params, out, command: str = "ttsjax run") -> dict:
+    """config.json of a run: everything needed to rerun it (docs/results.md)."""
+    return {
+        "command": command, "splits": splits, "episodes_per_split": args.episodes,
+        "episode_ids_hash": ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
+        "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
+        "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
+        "eval": dataclasses.asdict(config), "proposer_params": params_dict(params.proposer),
+        "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
+        "checkpoint": checkpoint_info(ev.proposer),
+        "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
+    }
+
+
+def close_host(host, out) -> None:
+    """Write a host proposer's statistics next to its results and close it."""
+    if host is None:
+        return
+    if hasattr(host, "stats"):
+        Path(out).mkdir(parents=True, exist_ok=True)
+        (Path(out) / "vlm_stats.json").write_text(json.dumps(host.stats(), indent=1, default=str))
+    if hasattr(host, "close"):
+        host.close()

@@ -1,0 +1,34 @@
+"""The host proposer that a run's options ask for (`--vlm openai` / `--vlm replay`), shared by `ttsjax run` and
+`ttsjax sweep`. Missing settings raise ValueError (the evaluation layer's SettingsError is a ValueError too; this
+layer sits below it)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def host_proposer(options, run_dir=None):
+    """The `HostProposer` that `options` (anything with the `RunOptions` attributes: an argparse namespace,
+    a `RunOptions`) asks for, or None (no vlm: the JAX-native proposer runs). `run_dir`: the run's results
+    folder, where the record goes by default."""
+    from ttsjax.policy.vlm.proposer import OpenAIProposer, ReplayProposer
+
+    kind = getattr(options, "vlm", None)
+    if kind is None:
+        return None
+    notice = not getattr(options, "no_safety_notice", False)
+    seed = getattr(options, "seed", 0)
+    if kind == "replay":
+        if not options.replay:
+            raise ValueError("--vlm replay needs --replay PATH (a record written with --record)")
+        return ReplayProposer(options.replay, match=options.replay_match)
+    if not options.model:
+        raise ValueError("--vlm openai needs --model (the model name the server serves)")
+    record = options.record
+    if record is None and run_dir is not None:
+        record = Path(run_dir) / "vlm_calls.jsonl.gz"
+    return OpenAIProposer(options.base_url, options.model, api_key_env=options.api_key_env,
+                          max_concurrency=options.max_concurrency, timeout=options.timeout,
+                          max_retries=options.max_retries, temperature=options.temperature,
+                          max_tokens=options.max_tokens, record=record, image_source=options.image_source,
+                          image_size=options.image_size, safety_notice=notice, seed=seed)

@@ -1,0 +1,202 @@
+"""Running a planned sweep: every group through one `Evaluator.run_many` call (each configuration written to its
+own results folder as its episodes finish), sweep.json kept current after every group, the summary rewritten.
+Where a sweep runs (here, in-process); what it runs is `plan.py`'s.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shutil
+import time
+
+from ttsjax.evaluation import runspec
+from ttsjax.evaluation.progress import Progress
+from ttsjax.sweep.plan import make_groups, plan
+from ttsjax.sweep.spec import RESUME_IGNORED, Sweep, load_sweep
+from ttsjax.sweep.summary import write_summary
+
+
+class SweepProgress:
+    """One line on stderr: configurations done / total, the running group's episodes, elapsed time, ETA (a
+    `Progress`: nothing when quiet or when stderr is not a terminal)."""
+
+    def __init__(self, n_configs: int, n_done: int, n_groups: int, enabled: bool, stream=None):
+        self.bar = Progress(1, enabled, stream)
+        self.n_configs, self.configs_done, self.n_groups = n_configs, n_done, n_groups
+        self.group_label, self.offset = "", 0
+
+    def label(self) -> str:
+        return f"configurations {self.configs_done}/{self.n_configs} | {self.group_label}"
+
+    def start_group(self, index: int, total: int, done: int):
+        self.group_label, self.offset = f"group {index + 1}/{self.n_groups}", done
+        self.bar.restart(max(total, 1), done, self.label())
+
+    def __call__(self, done, decision, active):
+        self.bar.label(self.label())
+        self.bar(self.offset + done, decision, active)
+
+    def close(self):
+        self.bar.close()
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=str))
+
+
+def _write_sweep_json(sweep: Sweep, sessions: list, complete: bool, argv) -> None:
+    from ttsjax.evaluation import results as R
+
+    doc = {"name": sweep.name, "grid_file": sweep.grid_file, "grid_format": sweep.format, "grid_text": sweep.text,
+           "grid": _jsonable(sweep.raw), "command": argv, "varied_keys": sweep.varied_keys,
+           "configurations": [{"index": c.index, "name": c.name, "origin": c.origin, "group": c.group,
+                               "varied": c.varied, "settings": c.settings, "splits": c.splits,
+                               "episodes": len(c.episodes)} for c in sweep.configs],
+           "groups": [g.describe() for g in sweep.groups], "sessions": sessions, "complete": complete}
+    R._write_json(sweep.out / "sweep.json", _jsonable(doc))
+
+
+def _apply_renames(sweep: Sweep) -> None:
+    """Move the folders of configurations whose name changed (two steps: the names may be swapped)."""
+    for old, new in sweep.renames.items():
+        (sweep.out / old).rename(sweep.out / f".renaming-{new}")
+    for new in sweep.renames.values():
+        (sweep.out / f".renaming-{new}").rename(sweep.out / new)
+
+
+def _replace_old(sweep: Sweep) -> None:
+    """--overwrite: delete the results folders of the sweep in `out` (and this grid's), its summary."""
+    names = {c.name for c in sweep.configs} | {c["name"] for c in (sweep.old or {}).get("configurations", [])}
+    for name in sorted(names):
+        folder = sweep.out / name
+        if folder.is_dir() and ((folder / "config.json").exists() or (folder / "episodes").is_dir()):
+            shutil.rmtree(folder)
+    for f in ("sweep.json", "summary.csv", "summary.md"):
+        (sweep.out / f).unlink(missing_ok=True)
+    for c in sweep.configs:
+        c.status, c.done, c.stored_max = "new", 0, None
+
+
+def run_sweep(grid, out=None, *, overwrite: bool = False, quiet: bool = True, argv=None,
+              evaluators: dict | None = None, flush_every: int | None = None) -> dict:
+    """Run (or continue) the sweep of grid file `grid` (or a `Sweep` from `plan`, whose out and overwrite
+    then apply) in `out` (default results/sweeps/<name>). Returns
+    {"out", "rows" (the summary), "metrics" {name: metrics}, "groups" (timings of this session)}.
+    `evaluators`: a dict {EvalConfig: Evaluator} to reuse compiled programs across calls (tests);
+    `flush_every`: write finished episodes every this many (default: the group's batch size)."""
+    if isinstance(grid, Sweep):
+        sweep, overwrite = grid, grid.overwrite
+    else:
+        sweep = plan(load_sweep(grid), out, overwrite)
+    if overwrite:
+        _replace_old(sweep)
+        sweep.groups = make_groups(sweep.configs)
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    _apply_renames(sweep)
+    sessions = list((sweep.old or {}).get("sessions", [])) if not overwrite else []
+    session = {"started": datetime.datetime.now().isoformat(timespec="seconds"), "command": argv, "groups": [],
+               "interrupted": False}
+    sessions.append(session)
+    _write_sweep_json(sweep, sessions, False, argv)
+    evaluators = {} if evaluators is None else evaluators
+    metrics: dict[str, dict] = {}
+    for c in sweep.configs:
+        if c.status == "done":
+            metrics[c.name] = json.loads((sweep.out / c.name / "metrics.json").read_text())
+    progress = SweepProgress(len(sweep.configs), len(metrics), len(sweep.groups), not quiet)
+    t_start = time.perf_counter()
+    try:
+        for gi, group in enumerate(sweep.groups):
+            todo = [c for c in group.configs if c.status != "done"]
+            if not todo:
+                continue
+            timing = _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_every)
+            session["groups"].append(timing)
+            _write_sweep_json(sweep, sessions, False, argv)
+            write_summary(sweep, metrics)
+    except BaseException:
+        session["interrupted"] = True
+        session["wall_s"] = time.perf_counter() - t_start
+        _write_sweep_json(sweep, sessions, False, argv)
+        progress.close()
+        raise
+    progress.close()
+    session["wall_s"] = time.perf_counter() - t_start
+    _write_sweep_json(sweep, sessions, True, argv)
+    rows = write_summary(sweep, metrics)
+    return {"out": sweep.out, "rows": rows, "metrics": metrics, "groups": session["groups"], "sweep": sweep}
+
+
+def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_every) -> dict:
+    """One group: one `run_many` call over every missing episode of its unfinished configurations."""
+    from ttsjax.evaluation import loop as EV
+    from ttsjax.evaluation import results as R
+
+    host = None
+    if group.host:
+        from ttsjax.policy.vlm.factory import host_proposer
+
+        host = host_proposer(todo[0].args(), run_dir=sweep.out / todo[0].name)
+        ev = EV.Evaluator(group.config, host_proposer=host)
+    else:
+        ev = evaluators.get(group.config)
+        if ev is None:
+            ev = evaluators[group.config] = EV.Evaluator(group.config)
+    try:
+        # every configuration of the group keeps its slot in the stacked parameters (the same compiled
+        # program as an uninterrupted run); only the missing episodes of unfinished ones are queued
+        members = group.configs if not group.host else todo
+        params = [runspec.eval_params(ev, c.args()) for c in members]
+        union: dict[tuple, int] = {}          # (split, episode id) -> position in `episodes`
+        episodes: list = []
+        writers, remaining, items = {}, {}, []
+        for ci, c in enumerate(members):
+            if c.status == "done":
+                continue
+            folder = sweep.out / c.name
+            rc = runspec.run_config(c.args(), c.splits, c.episodes, group.config, ev, host, params[ci], folder,
+                            command="ttsjax sweep")
+            detect = c.settings["detect_prob"]
+            rc.update({"detect_prob": round(float(params[ci].detect_prob), 6) if detect is None else detect,
+                       "settings": c.settings,
+                       "sweep": {"name": sweep.name, "configuration": c.name, "index": c.index,
+                                 "group": group.id, "out_dir": str(sweep.out)}})
+            writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0)
+            done = writers[ci].done_episode_ids()
+            for k, e in enumerate(c.episodes):  # random stream: the position in its run, as `ttsjax run` has it
+                if e.episode_id in done:
+                    continue
+                u = union.setdefault((e.split, e.episode_id), len(episodes))
+                if u == len(episodes):
+                    episodes.append(e)
+                items.append((u, ci, k))
+            remaining[ci] = len(c.episodes) - len(done & {e.episode_id for e in c.episodes})
+        total = sum(len(c.episodes) for c in todo)
+        progress.start_group(gi, total, total - len(items))
+        t0 = time.perf_counter()
+        first = {}
+
+        def on_decision(d, active, finished):
+            first.setdefault("s", time.perf_counter() - t0)
+            progress(finished, d, active)
+
+        def finish(ci):
+            metrics[members[ci].name] = writers.pop(ci).finalize()
+            members[ci].status = "done"
+            progress.configs_done += 1
+
+        for ci in [ci for ci, n in remaining.items() if n == 0]:
+            finish(ci)
+        if items:
+            for ci, records, table in ev.run_many(episodes, params, items, group.seed, on_decision, flush_every):
+                writers[ci].append(records, table)
+                remaining[ci] -= len(records)
+                if remaining[ci] == 0:
+                    finish(ci)
+        progress(total - progress.offset, None, None)
+        return {"id": group.id, "configurations": [c.name for c in todo], "episodes": len(items),
+                "wall_s": time.perf_counter() - t0, "first_decision_s": first.get("s", 0.0)}
+    finally:
+        if host is not None:
+            runspec.close_host(host, sweep.out / todo[0].name)

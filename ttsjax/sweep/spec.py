@@ -1,0 +1,476 @@
+"""What a grid file says: reading .toml / .yaml, the keys a grid may set (generated from `RunOptions`), coercing
+and validating values, expanding [fixed] / [grid] / [[include]] into configurations (`GridError` lists every
+problem found), and `load_sweep`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import functools
+import itertools
+import json
+import math
+import re
+from pathlib import Path
+
+from ttsjax.evaluation import runspec
+from ttsjax.evaluation.options import OPTIONS, Option, SettingsError
+
+try:
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+SWEEP_LEVEL = tuple(k for k, o in OPTIONS.items() if o.role == "sweep")   # `ttsjax run` options a grid cannot set
+TOP_LEVEL = ("name", "description", "fixed", "grid", "include")
+# config.json keys that do not change any episode's result: not compared when a configuration resumes
+RESUME_IGNORED = frozenset({"resume", "overwrite", "out_dir", "notes", "sweep", "eval.batch_size"})
+MAX_LISTED = 40                 # problems printed at most (GridError.problems has all)
+
+
+class SweepError(Exception):
+    """A user error of `ttsjax sweep` (the CLI prints it and exits 2)."""
+
+
+class GridError(SweepError):
+    """An invalid grid file: every problem found, each naming where it is."""
+
+    def __init__(self, problems, source=None):
+        self.problems = list(problems)
+        self.source = source
+        where = f"{source}: " if source is not None else ""
+        if len(self.problems) == 1:
+            super().__init__(f"{where}invalid grid: {self.problems[0]}")
+        else:
+            shown = self.problems[:MAX_LISTED] + ([f"... and {len(self.problems) - MAX_LISTED} more"]
+                                                  if len(self.problems) > MAX_LISTED else [])
+            super().__init__(f"{where}invalid grid ({len(self.problems)} problems):\n" +
+                             "\n".join(f"  - {p}" for p in shown))
+
+
+class SweepMismatchError(SweepError):
+    """--out holds a sweep that the grid no longer describes (resuming it would mix different settings)."""
+
+
+# ---- the keys a grid may set ---------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=1)
+def run_options() -> dict[str, Option]:
+    """Every key a grid may set: the `RunOptions` fields but the sweep-level ones (`ttsjax run`'s options,
+    then p_max, s_max and detect_prob). `surrogate.<field>` keys are handled apart (`surrogate_fields`)."""
+    return {k: o for k, o in OPTIONS.items() if o.role != "sweep"}
+
+
+@functools.lru_cache(maxsize=1)
+def surrogate_fields() -> tuple[str, ...]:
+    from ttsjax.policy import proposers
+
+    return tuple(f.name for f in dataclasses.fields(proposers.SurrogateParams))
+
+
+def role_of(key: str) -> str:
+    if key.startswith("surrogate."):
+        return "traced"
+    return run_options()[key].role
+
+
+def _suggest(key: str) -> str:
+    if key.startswith("surrogate."):
+        near = difflib.get_close_matches(key[len("surrogate."):], surrogate_fields(), n=1)
+        if near:
+            return f"; did you mean surrogate.{near[0]}?"
+        return f"; SurrogateParams fields: {', '.join(surrogate_fields())}"
+    candidates = list(run_options()) + [f"surrogate.{f}" for f in surrogate_fields()]
+    near = difflib.get_close_matches(key.replace("-", "_"), candidates, n=1, cutoff=0.6)
+    return f"; did you mean {near[0]}?" if near else ""
+
+
+def _key_problem(key) -> str | None:
+    if not isinstance(key, str):
+        return f"key {key!r} is not a string"
+    if key in SWEEP_LEVEL:
+        return f"{key} is an option of the sweep itself, not of a configuration (give it on the command line)"
+    if key in run_options():
+        return None
+    if key.startswith("surrogate.") and key[len("surrogate."):] in surrogate_fields():
+        return None
+    return f"unknown key {key!r}{_suggest(key)}"
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _type_name(v) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "a list",
+            dict: "a table", type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def _coerce(key: str, v):
+    """(value in canonical form, None) or (None, what is wrong)."""
+    if key.startswith("surrogate."):
+        if not _number(v) or not math.isfinite(v):
+            return None, f"expected a finite number, got {v!r} ({_type_name(v)})"
+        return float(v), None
+    opt = run_options()[key]
+    if v is None:
+        return (None, None) if opt.nullable else (None, f"expected {_expected(opt)}, got null")
+    kind = opt.kind
+    if kind == "bool":
+        ok = isinstance(v, bool)
+    elif kind in ("posint", "int"):
+        ok = isinstance(v, int) and not isinstance(v, bool)
+        if ok and kind == "posint" and v < 1:
+            return None, f"{key} must be an integer >= 1, got {v}"
+    elif kind == "float":
+        ok = _number(v)
+        if ok and (problem := opt.problem(v, key, ranges=False)):
+            return None, problem
+        v = float(v) if ok else v
+    elif kind == "weights":
+        if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(_number(x) for x in v)):
+            return None, f"weights must be 3 numbers [w_obs, w_tar, w_prog], got {v!r}"
+        if problem := opt.problem(v, key):
+            return None, problem
+        return [float(x) for x in v], None
+    else:
+        ok = isinstance(v, str)
+    if not ok:
+        hint = ""
+        if isinstance(v, str) and kind == "float" and re.fullmatch(r"[-+]?[\d.]+[eE][-+]?\d+", v.strip()):
+            hint = " (YAML reads an exponent without a decimal point as text: write e.g. 1.0e-3)"
+        return None, f"expected {_expected(opt)}, got {v!r} ({_type_name(v)}){hint}"
+    if opt.choices is not None and v not in opt.choices:
+        return None, f"{key} must be one of {list(opt.choices)}, got {v!r}"
+    return v, None
+
+
+def _expected(opt: Option) -> str:
+    return {"bool": "true or false", "posint": "an integer >= 1", "int": "an integer", "float": "a number",
+            "weights": "3 numbers", "str": "a string"}[opt.kind]
+
+
+# ---- grid files ----------------------------------------------------------------------------------------
+
+def read_grid_file(path) -> tuple[dict, str, str]:
+    """(content, text, format) of a .toml / .yaml / .yml grid file; GridError names the file and the parser's
+    message when it does not parse."""
+    path = Path(path)
+    fmt = {".toml": "toml", ".yaml": "yaml", ".yml": "yaml"}.get(path.suffix.lower())
+    if fmt is None:
+        raise GridError([f"unknown grid file type {path.suffix or '(none)'!r}: use .toml, .yaml or .yml"], path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise GridError([f"cannot read the file: {e.strerror or e}"], path) from None
+    if fmt == "toml":
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise GridError([f"cannot parse as TOML: {e}"], path) from None
+    else:
+        import yaml
+
+        try:
+            raw = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise GridError([f"cannot parse as YAML: {' '.join(str(e).split())}"], path) from None
+        raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise GridError([f"the top level must be a table of keys, got {_type_name(raw)}"], path)
+    return raw, text, fmt
+
+
+@dataclasses.dataclass
+class Configuration:
+    """One expanded configuration: settings holds every key (defaults resolved), varied the sweep's varied
+    keys only; name is its results folder."""
+
+    index: int
+    origin: str
+    settings: dict
+    varied: dict
+    name: str = ""
+    splits: list = dataclasses.field(default_factory=list)
+    episodes: list = dataclasses.field(default_factory=list, repr=False)
+    group: str = ""
+    status: str = "new"          # new | partial | done (after `plan`)
+    done: int = 0                # episodes already in its folder
+    stored_max: tuple | None = None
+
+    def args(self, **extra) -> argparse.Namespace:
+        """The settings as a `ttsjax run` argument namespace (what the shared builders take)."""
+        plain = {k: v for k, v in self.settings.items() if not k.startswith("surrogate.")}
+        knobs = {k[len("surrogate."):]: v for k, v in self.settings.items() if k.startswith("surrogate.")}
+        return argparse.Namespace(**plain, surrogate=knobs, out=None, resume=True, overwrite=False, quiet=True,
+                                  **extra)
+
+
+@dataclasses.dataclass
+class Sweep:
+    name: str
+    grid_file: str
+    format: str
+    text: str
+    raw: dict
+    configs: list
+    varied_keys: list
+    out: Path | None = None
+    groups: list = dataclasses.field(default_factory=list)
+    old: dict | None = None      # the sweep.json found in `out`
+    overwrite: bool = False
+    renames: dict = dataclasses.field(default_factory=dict)   # existing folder -> its configuration's new name
+
+
+def _defaults() -> dict:
+    return {k: (list(o.default) if isinstance(o.default, list) else o.default) for k, o in run_options().items()}
+
+
+def _section(raw, name, problems, want_list=False):
+    v = raw.get(name)
+    if v is None:
+        return [] if want_list else {}
+    if want_list:
+        if isinstance(v, dict):
+            v = [v]
+        if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+            problems.append(f"[[{name}]] must be a list of tables of settings, got {_type_name(v)}")
+            return []
+        return v
+    if not isinstance(v, dict):
+        problems.append(f"[{name}] must be a table of settings, got {_type_name(v)}")
+        return {}
+    return v
+
+
+def _flat(entries) -> dict:
+    """TOML reads `surrogate.p_correct = 0.4` as a table {"surrogate": {"p_correct": 0.4}}: flatten it."""
+    flat = {}
+    for key, value in (entries if isinstance(entries, dict) else {}).items():
+        if key == "surrogate" and isinstance(value, dict):
+            flat.update({f"surrogate.{k}": v for k, v in value.items()})
+        else:
+            flat[key] = value
+    return flat
+
+
+def _check_entries(entries: dict, where: str, problems: list, lists: bool = False) -> dict:
+    """Keys and value types of a section; returns {key: canonical value (or list of them)} for the valid ones."""
+    out = {}
+    for key, value in _flat(entries).items():
+        p = _key_problem(key)
+        if p:
+            problems.append(f"{where}: {p}")
+            continue
+        if lists:
+            if not isinstance(value, list):
+                example = " (a list of weight triples, e.g. [[0.5, 0.3, 0.2]])" if key == "weights" else ""
+                problems.append(f"{where}.{key}: a grid key takes a list of values{example}, got {value!r}")
+                continue
+            if not value:
+                problems.append(f"{where}.{key}: the list of values is empty")
+                continue
+            if key == "weights" and all(_number(x) for x in value):
+                problems.append(f"{where}.weights: a grid key takes a list of weight triples, e.g. "
+                                f"[[0.5, 0.3, 0.2], [0.2, 0.3, 0.5]]; got one triple {value!r}")
+                continue
+            vals, ok = [], True
+            for i, v in enumerate(value):
+                c, err = _coerce(key, v)
+                if err:
+                    problems.append(f"{where}.{key}[{i}]: {err}")
+                    ok = False
+                vals.append(c)
+            if ok:
+                seen = [json.dumps(v) for v in vals]
+                dups = sorted({v for v in seen if seen.count(v) > 1})
+                if dups:
+                    problems.append(f"{where}.{key}: repeated values {', '.join(dups)}")
+                else:
+                    out[key] = vals
+        else:
+            c, err = _coerce(key, value)
+            if err:
+                problems.append(f"{where}.{key}: {err}")
+            else:
+                out[key] = c
+    return out
+
+
+def _value_problems_of(settings: dict) -> list[str]:
+    """What the existing validators say about one configuration's settings (EvalConfig, splits, ranges)."""
+    cfg = Configuration(0, "", settings, {})
+    args = cfg.args()
+    out = []
+    try:
+        runspec.resolve_splits(args.split)
+    except SettingsError as e:
+        out.append(str(e).replace("--split", "split"))
+    try:
+        runspec.eval_config(args, 1, max(args.p_max or 1, args.par), max(args.s_max or 1, args.ser))
+    except (ValueError, KeyError) as e:
+        out.append(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+    out += runspec.value_problems(args, cli_names=False)
+    return out
+
+
+def _combination_problems(settings: dict) -> list[str]:
+    """Problems of a combination of valid values."""
+    out = []
+    for key, top in (("par", "p_max"), ("ser", "s_max")):
+        if settings[top] is not None and settings[key] > settings[top]:
+            out.append(f"{key}={settings[key]} exceeds {top}={settings[top]}")
+    knobs = [k for k in settings if k.startswith("surrogate.")]
+    host = settings.get("vlm") is not None
+    if settings["reflection"] == "neutral" and (settings["proposer"] != "surrogate" or host):
+        out.append("reflection='neutral' is a regime of the surrogate VLM; it needs proposer='surrogate' and no vlm")
+    if knobs and (settings["proposer"] != "surrogate" or host):
+        out.append(f"{', '.join(knobs)}: knobs of the surrogate VLM; they need proposer='surrogate' and no vlm")
+    if knobs and settings["reflection"] == "neutral":
+        from ttsjax.policy import proposers as P
+
+        clash = [k for k in knobs if k[len("surrogate."):] in P.REFLECTION_NEUTRAL]
+        if clash:
+            out.append(f"reflection='neutral' sets {', '.join(sorted(P.REFLECTION_NEUTRAL))}; "
+                       f"{', '.join(clash)} contradicts it (set one or the other)")
+    if not host:
+        defaults = _defaults()
+        unused = [k for k in settings if role_of(k) == "host" and settings[k] != defaults[k]]
+        if unused:
+            out.append(f"{', '.join(unused)} configure a real VLM; they need vlm = 'openai' or 'replay'")
+    if settings.get("vlm") == "openai" and not settings.get("model"):
+        out.append("vlm='openai' needs model (the model name the server serves)")
+    if settings.get("vlm") == "replay":
+        if not settings.get("replay"):
+            out.append("vlm='replay' needs replay (a record written with record)")
+        elif not Path(settings["replay"]).exists():
+            out.append(f"replay file {settings['replay']!r} does not exist")
+    if settings["proposer"] in ("cma", "cma_greedy") and not host:
+        problem = _proposer_problem(settings["proposer"])
+        if problem:
+            out.append(problem)
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _proposer_problem(name: str) -> str | None:
+    from ttsjax.policy import proposers
+
+    try:
+        proposers.make_proposer(name)
+    except Exception as e:  # noqa: BLE001 - e.g. a missing checkpoint; reported as the reason
+        return f"proposer {name!r} cannot be built: {e}"
+    return None
+
+
+def _where(settings: dict, varied: list) -> str:
+    shown = ", ".join(f"{k}={fmt_value(settings[k])}" for k in varied if k in settings)
+    return f" ({shown})" if shown else ""
+
+
+def expand(raw: dict, source=None) -> tuple[str, list[Configuration], list[str]]:
+    """(name, configurations, varied keys) of a parsed grid; GridError lists every problem found."""
+    problems: list[str] = []
+    for key in raw:
+        if key not in TOP_LEVEL:
+            near = difflib.get_close_matches(str(key), TOP_LEVEL, n=1)
+            what = f"; did you mean {near[0]}?" if near else (
+                "; settings go in [fixed] or [grid]" if isinstance(key, str) and _key_problem(key) is None else "")
+            problems.append(f"unknown top-level key {key!r}{what} (valid: {', '.join(TOP_LEVEL)})")
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "-", Path(source).stem).strip("-") if source is not None else ""
+    name = raw.get("name", stem or "sweep")
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name or ""):
+        problems.append(f"name must be a non-empty string of letters, digits, '.', '_', '-'; got {name!r}")
+    if "description" in raw and not isinstance(raw["description"], str):
+        problems.append("description must be a string")
+    fixed = _check_entries(_section(raw, "fixed", problems), "fixed", problems)
+    grid = _check_entries(_section(raw, "grid", problems), "grid", problems, lists=True)
+    includes = [_check_entries(e, f"include[{i}]", problems)
+                for i, e in enumerate(_section(raw, "include", problems, want_list=True))]
+    for key in sorted(set(_flat(raw.get("fixed"))) & set(_flat(raw.get("grid")))):
+        problems.append(f"{key} is in both [fixed] and [grid]: give it in one place")
+    # each value on its own, through the existing validators (EvalConfig, splits, ranges)
+    base = {**_defaults(), **fixed}
+    seen: set[str] = set()
+
+    def check_values(where, entries):
+        for key, vals in entries.items():
+            for i, v in enumerate(vals if where == "grid" else [vals]):
+                for p in _value_problems_of({**_defaults(), key: v}):
+                    label = f"{where}.{key}[{i}]" if where == "grid" else f"{where}.{key}"
+                    if p not in seen:
+                        seen.add(p)
+                        problems.append(f"{label}: {p}")
+
+    check_values("fixed", fixed)
+    check_values("grid", grid)
+    for i, inc in enumerate(includes):
+        check_values(f"include[{i}]", inc)
+    if problems:
+        raise GridError(problems, source)
+    varied = list(grid)
+    for inc in includes:
+        varied += [k for k in inc if k not in varied]
+    entries: list[tuple[str, dict]] = []
+    if grid or not includes:
+        keys = list(grid)
+        for combo in itertools.product(*(grid[k] for k in keys)):
+            entries.append(("grid", {**base, **dict(zip(keys, combo))}))
+    entries += [(f"include[{i}]", {**base, **inc}) for i, inc in enumerate(includes)]
+    configs = []
+    first: dict[str, int] = {}
+    for index, (origin, settings) in enumerate(entries):
+        settings = {**settings, "split": ",".join(runspec.resolve_splits(settings["split"]))}
+        for p in _value_problems_of(settings) + _combination_problems(settings):
+            msg = f"{p}{_where(settings, varied)}"
+            if msg not in seen:
+                seen.add(msg)
+                problems.append(f"configuration {index} ({origin}): {msg}")
+        ident = json.dumps(settings, sort_keys=True)
+        if ident in first:
+            j = first[ident]
+            problems.append(f"configuration {index} ({origin}) duplicates configuration {j} "
+                            f"({entries[j][0]}){_where(settings, varied)}")
+        else:
+            first[ident] = index
+        configs.append(Configuration(index, origin, settings, {k: settings[k] for k in varied}))
+    if problems:
+        raise GridError(problems, source)
+    width = max(3, len(str(len(configs) - 1)))
+    for c in configs:
+        c.name = config_name(c.index, c.varied, width)
+    return name, configs, varied
+
+
+def fmt_value(v) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, list):
+        return ",".join(fmt_value(x) for x in v)
+    return str(v)
+
+
+def config_name(index: int, varied: dict, width: int = 3) -> str:
+    """Results folder of a configuration: `c007_par3_ser2_safety-corridor` (index, then the varied values)."""
+    parts = []
+    for key, v in varied.items():
+        k = key.split(".")[-1]
+        s = f"{k}{fmt_value(v)}" if _number(v) else f"{k}-{fmt_value(v).replace(',', '-')}"
+        parts.append(re.sub(r"[^A-Za-z0-9._-]+", "-", s))
+    slug = "_".join(parts)[:96].rstrip("-_.")
+    return f"c{index:0{width}d}" + (f"_{slug}" if slug else "")
+
+
+def load_sweep(path) -> Sweep:
+    """Parse, expand and validate a grid file (no compile, no physics, nothing written)."""
+    raw, text, fmt = read_grid_file(path)
+    name, configs, varied = expand(raw, path)
+    for c in configs:
+        c.splits, c.episodes = runspec.load_episodes(c.args())
+    return Sweep(name=name, grid_file=str(path), format=fmt, text=text, raw=raw, configs=configs,
+                 varied_keys=varied)
+
