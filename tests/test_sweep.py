@@ -8,8 +8,8 @@ import shutil
 import jax.numpy as jnp
 import pytest
 
+from ttsjax import cli
 from ttsjax import sweep as S
-from ttsjax.cli import app as cli
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import results as R
 from ttsjax.world import episodes
@@ -234,7 +234,7 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_work(tmp_path, mo
     monkeypatch.setattr(R.RunWriter, "append", append)
     assert not json.loads((out / "sweep.json").read_text())["complete"]
     names = ["c000_par1_safety-paper_alpha10", "c001_par2_safety-paper_alpha10"]
-    assert [len(S._done_ids(out / c)) for c in names] == [4, 1]
+    assert [len(S.done_ids(out / c)) for c in names] == [4, 1]
     assert not (out / "c002_par2_safety-corridor_alpha5").exists()
     queued = []
     run_many = EV.Evaluator.run_many

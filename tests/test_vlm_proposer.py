@@ -12,6 +12,7 @@ from ttsjax.cli import vlm_args as cli_args
 from ttsjax.evaluation.loop import EvalConfig, evaluate
 from ttsjax.policy.proposers import ProposerUnavailable
 from ttsjax.policy.vlm import prompts, store
+from ttsjax.policy.vlm.factory import host_proposer
 from ttsjax.policy.vlm.proposer import OpenAIProposer, ReplayProposer, estimate_cost
 from ttsjax.sim import render
 from ttsjax.world import episodes
@@ -199,14 +200,14 @@ def test_estimate_cost():
 def test_cli_args(tmp_path):
     p = argparse.ArgumentParser()
     cli_args.add_vlm_arguments(p)
-    assert cli_args.host_proposer_from_args(p.parse_args([])) is None
+    assert host_proposer(p.parse_args([])) is None
     with ScriptedServer() as s:
         args = p.parse_args(["--vlm", "openai", "--base-url", s.url, "--model", "m", "--image-source", "depth",
                              "--max-concurrency", "3", "--timeout", "5"])
-        prop = cli_args.host_proposer_from_args(args, run_dir=tmp_path)
+        prop = host_proposer(args, run_dir=tmp_path)
         assert prop.client.max_concurrency == 3 and prop.writer.path == tmp_path / "vlm_calls.jsonl.gz"
         prop.close()
     args = p.parse_args(["--vlm", "replay", "--replay", str(tmp_path / "vlm_calls.jsonl.gz")])
-    assert isinstance(cli_args.host_proposer_from_args(args), ReplayProposer)
-    with pytest.raises(SystemExit):
-        cli_args.host_proposer_from_args(p.parse_args(["--vlm", "openai"]))
+    assert isinstance(host_proposer(args), ReplayProposer)
+    with pytest.raises(ValueError, match="--vlm openai needs --model"):   # a settings error, no longer SystemExit
+        host_proposer(p.parse_args(["--vlm", "openai"]))
