@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ttsjax.cli import app as cli
+from ttsjax import cli
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import results as R
 from ttsjax.world import episodes

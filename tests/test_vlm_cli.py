@@ -6,7 +6,7 @@ import json
 import pyarrow.parquet as pq
 from vlm_server import ScriptedServer
 
-from ttsjax.cli import app as cli
+from ttsjax import cli
 
 ARGS = ["run", "--split", "ci_ts", "--episodes", "2", "--par", "2", "--ser", "2", "--engine", "rigid",
         "--resolution", "8", "--max-decisions", "3", "--batch-size", "2", "--quiet", "--image-source", "depth",

@@ -1,5 +1,10 @@
-"""The `ttsjax` command line (argparse only): `run`, `sweep`, `rescore`, `scene ...`."""
+"""The `ttsjax` command line (argparse only): `run`, `sweep`, `rescore`, `scene ...`.
 
-from ttsjax.cli.app import CliError, main
+  app.py      build_parser, main          common.py   CliError, setup_jax, small argument parsers
+  run.py      `ttsjax run` (flags from RunOptions)   sweep.py   `ttsjax sweep`   rescore.py   `ttsjax rescore`
+"""
+
+from ttsjax.cli.app import main
+from ttsjax.cli.common import CliError
 
 __all__ = ["CliError", "main"]

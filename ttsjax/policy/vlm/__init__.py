@@ -5,6 +5,6 @@
   ttsjax.policy.vlm.parse     parse_waypoint, Counters, CAP, REASONS
   ttsjax.policy.vlm.store     RecordWriter, read_records, request_key, ReplayMissing
   ttsjax.policy.vlm.proposer  OpenAIProposer, ReplayProposer, estimate_cost
-  ttsjax.cli.vlm_args  add_vlm_arguments, host_proposer_from_args
+  ttsjax.policy.vlm.factory   host_proposer (the options -> OpenAIProposer / ReplayProposer)
 See docs/vlm.md.
 """
