@@ -28,6 +28,19 @@ def _aabbs_from_mujoco(scene: sc.Scene) -> tuple[np.ndarray, np.ndarray]:
     return centre - half, centre + half
 
 
+def test_geom_type_constants_are_mujocos():
+    """The world layer spells out mjtGeom values so it need not import MuJoCo; they must be MuJoCo's, and sim
+    must use the same objects rather than its own copy."""
+    from ttsjax.sim import collision
+
+    assert (sc.SPHERE, sc.CAPSULE, sc.CYLINDER, sc.BOX) == (
+        int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+        int(mujoco.mjtGeom.mjGEOM_CYLINDER), int(mujoco.mjtGeom.mjGEOM_BOX))
+    assert sc.GEOM_TYPES == {"sphere": sc.SPHERE, "capsule": sc.CAPSULE, "cylinder": sc.CYLINDER, "box": sc.BOX}
+    assert (collision.SPHERE, collision.CAPSULE, collision.CYLINDER, collision.BOX) == (
+        sc.SPHERE, sc.CAPSULE, sc.CYLINDER, sc.BOX)
+
+
 def test_registry_roles_and_styles():
     seen, unseen = maps.list_maps("seen"), maps.list_maps("unseen")
     assert set(seen) | set(unseen) == set(ALL_MAPS) and not set(seen) & set(unseen)

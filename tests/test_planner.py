@@ -13,7 +13,7 @@ def boxes(specs, extent=(0.0, 0.0, 100.0, 100.0), name="hand"):
     """A scene of upright boxes, each ((cx, cy, cz), (hx, hy, hz))."""
     n = len(specs)
     geoms = sc.Geoms(
-        type=np.full(n, 6, np.int32),
+        type=np.full(n, sc.BOX, np.int32),
         pos=np.array([s[0] for s in specs], float).reshape(n, 3),
         quat=np.tile([1.0, 0, 0, 0], (n, 1)),
         size=np.array([s[1] for s in specs], float).reshape(n, 3),
@@ -96,3 +96,34 @@ def test_rotated_box_is_rasterised_by_its_footprint():
     across = np.array([50, 50]) + 15 * np.array([-math.sin(yaw), math.cos(yaw)])
     assert grid.top_at(along) == pytest.approx(10.0)
     assert grid.top_at(across) == 0.0
+
+
+def test_every_third_party_import_is_declared():
+    """The planner's scipy (and every other import of the package) must be a declared dependency, or the package
+    installs and then fails at import. Optional extras count; shapely arrives with the `osm` extra's pyrosm."""
+    import ast
+    import re
+    import sys
+    from pathlib import Path
+
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    specs = project["dependencies"] + [s for extra in project["optional-dependencies"].values() for s in extra]
+    declared = {re.match(r"[A-Za-z0-9_.\-]+", s).group(0).lower() for s in specs}
+    distribution = {"yaml": "pyyaml", "shapely": "pyrosm"}  # import name -> the distribution that provides it
+    imported = set()
+    for f in (root / "ttsjax").rglob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                imported.add(node.module.split(".")[0])
+    third_party = {m for m in imported if m not in sys.stdlib_module_names and m != "ttsjax"}
+    assert "scipy" in third_party
+    missing = sorted(m for m in third_party if distribution.get(m, m) not in declared)
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"

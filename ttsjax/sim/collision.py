@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ttsjax.world import scene as scene_lib
+from ttsjax.world.scene import BOX, CAPSULE, CYLINDER, SPHERE  # noqa: F401  (re-exported for sim.depth)
 
-SPHERE, CAPSULE, CYLINDER, BOX = 2, 3, 5, 6
 FAR = 1.0e6  # where padding geoms sit (metres); they are also masked by `valid`
 BIG = 1.0e9  # distance reported for padding geoms
 

@@ -490,12 +490,12 @@ def occupancy_slice(scene: sc.Scene, z: float, resolution: float = 2.0, clearanc
     for k in range(len(g)):
         t, (cx, cy, cz), s = int(g.type[k]), g.pos[k], g.size[k]
         dz = z - cz
-        if t == 6:
+        if t == sc.BOX:
             half_z, reach = s[2], float(np.hypot(s[0], s[1]))
-        elif t == 2:
+        elif t == sc.SPHERE:
             half_z, reach = s[0], s[0]
         else:
-            half_z, reach = s[1] + (s[0] if t == 3 else 0.0), s[0]
+            half_z, reach = s[1] + (s[0] if t == sc.CAPSULE else 0.0), s[0]
         if abs(dz) > half_z + clearance:
             continue
         reach += clearance
@@ -506,17 +506,17 @@ def occupancy_slice(scene: sc.Scene, z: float, resolution: float = 2.0, clearanc
         px = x0 + (np.arange(i0, i1) + 0.5) * resolution - cx
         py = y0 + (np.arange(j0, j1) + 0.5) * resolution - cy
         dx, dy = np.meshgrid(px, py, indexing="ij")
-        if t == 6:
+        if t == sc.BOX:
             u = rot[k][:2, :2].T @ np.stack([dx.ravel(), dy.ravel()])  # world offsets -> box frame
             ex = np.maximum(np.abs(u[0]) - s[0], 0)
             ey = np.maximum(np.abs(u[1]) - s[1], 0)
             ez = max(abs(dz) - s[2], 0.0)
             inside = (ex**2 + ey**2 + ez**2 <= clearance**2).reshape(dx.shape)
         else:
-            if t == 2:
+            if t == sc.SPHERE:
                 radius = math.sqrt(max(s[0] ** 2 - dz**2, 0.0)) if abs(dz) <= s[0] else 0.0
                 ez = max(abs(dz) - s[0], 0.0)
-            elif t == 3:
+            elif t == sc.CAPSULE:
                 radius, ez = s[0], 0.0
                 ez = max(abs(dz) - s[1], 0.0)
                 radius = math.sqrt(max(s[0] ** 2 - ez**2, 0.0)) if ez <= s[0] else 0.0

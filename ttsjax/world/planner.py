@@ -71,7 +71,7 @@ def geom_distance(geoms: sc.Geoms, points: np.ndarray) -> np.ndarray:
     zc = np.clip(q[..., 2], -s[..., 1], s[..., 1])
     d_cap = np.sqrt(q[..., 0] ** 2 + q[..., 1] ** 2 + (q[..., 2] - zc) ** 2) - s[..., 0]
     d_sph = np.linalg.norm(q, axis=-1) - s[..., 0]
-    return np.select([t == 6, t == 5, t == 3], [d_box, d_cyl, d_cap], d_sph)
+    return np.select([t == sc.BOX, t == sc.CYLINDER, t == sc.CAPSULE], [d_box, d_cyl, d_cap], d_sph)
 
 
 def sample_polyline(path: np.ndarray, step: float) -> np.ndarray:
@@ -180,7 +180,8 @@ def _rasterise(top: np.ndarray, origin: np.ndarray, cell: float, clearance: floa
     ext_cyl = ax[:, :, 2] * s[:, 1:2] + radial
     ext_cap = ax[:, :, 2] * s[:, 1:2] + s[:, :1]
     ext_sph = np.repeat(s[:, :1], 3, axis=1)
-    ext = np.select([t[:, None] == 6, t[:, None] == 5, t[:, None] == 3], [ext_box, ext_cyl, ext_cap], ext_sph)
+    tc = t[:, None]
+    ext = np.select([tc == sc.BOX, tc == sc.CYLINDER, tc == sc.CAPSULE], [ext_box, ext_cyl, ext_cap], ext_sph)
     tops = geoms.pos[:, 2] + ext[:, 2]
     upright = np.abs(rot[:, 2, 2]) > 1 - 1e-6
     ny, nx = top.shape
@@ -198,11 +199,11 @@ def _rasterise(top: np.ndarray, origin: np.ndarray, cell: float, clearance: floa
         ys = origin[1] + cell * np.arange(j0, j1 + 1)
         dx = xs[None, :] - c[0]
         dy = ys[:, None] - c[1]
-        if upright[g] and t[g] == 6:
+        if upright[g] and t[g] == sc.BOX:
             lx = rot[g, 0, 0] * dx + rot[g, 1, 0] * dy
             ly = rot[g, 0, 1] * dx + rot[g, 1, 1] * dy
             d = np.hypot(np.maximum(np.abs(lx) - s[g, 0], 0), np.maximum(np.abs(ly) - s[g, 1], 0))
-        elif upright[g] or t[g] == 2:
+        elif upright[g] or t[g] == sc.SPHERE:
             d = np.maximum(np.hypot(dx, dy) - s[g, 0], 0)
         else:  # tilted: conservative axis-aligned footprint
             d = np.hypot(np.maximum(np.abs(dx) - ext[g, 0], 0), np.maximum(np.abs(dy) - ext[g, 1], 0))

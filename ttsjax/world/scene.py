@@ -34,7 +34,10 @@ import numpy as np
 
 SCENE_FORMAT = "ttsjax.scene/1"
 
-GEOM_TYPES = {"sphere": 2, "capsule": 3, "cylinder": 5, "box": 6}
+# MuJoCo `mjtGeom` values (mjGEOM_SPHERE, ...), spelled out so the world layer needs no MuJoCo import;
+# tests/test_citygen.py checks them against `mujoco.mjtGeom`.
+SPHERE, CAPSULE, CYLINDER, BOX = 2, 3, 5, 6
+GEOM_TYPES = {"sphere": SPHERE, "capsule": CAPSULE, "cylinder": CYLINDER, "box": BOX}
 GEOM_NAMES = {v: k for k, v in GEOM_TYPES.items()}
 
 # Semantic categories of geoms; `target` and `distractor` are added per episode, never stored in a map.
@@ -125,9 +128,9 @@ class Geoms:
     def bounding_radius(self) -> np.ndarray:
         """(G,) radius of a sphere about `pos` that contains each geom (exact for culling)."""
         s = self.size
-        r = np.where(self.type == 6, np.linalg.norm(s, axis=-1), s[:, 0])
-        r = np.where(self.type == 5, np.hypot(s[:, 0], s[:, 1]), r)
-        r = np.where(self.type == 3, s[:, 0] + s[:, 1], r)
+        r = np.where(self.type == BOX, np.linalg.norm(s, axis=-1), s[:, 0])
+        r = np.where(self.type == CYLINDER, np.hypot(s[:, 0], s[:, 1]), r)
+        r = np.where(self.type == CAPSULE, s[:, 0] + s[:, 1], r)
         return r
 
     def validate(self, where: str = "geoms") -> None:
@@ -144,7 +147,7 @@ class Geoms:
         if bad.any():
             i = int(np.argmax(bad))
             raise SceneFormatError(f"{where}[{i}]: field 'type' = {self.type[i]} is not one of {sorted(GEOM_NAMES)}")
-        need = np.where(self.type == 6, 3, np.where(self.type == 2, 1, 2))
+        need = np.where(self.type == BOX, 3, np.where(self.type == SPHERE, 1, 2))
         pos_sizes = self.size > 0
         ok = np.where(need == 3, pos_sizes.all(-1), np.where(need == 1, pos_sizes[:, 0], pos_sizes[:, :2].all(-1)))
         if not ok.all():
