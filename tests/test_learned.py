@@ -11,6 +11,7 @@ from ttsjax.policy.learned import cma, demos, train
 from ttsjax.policy.learned.proposer import CMAProposer
 from ttsjax.policy.proposers import EpisodeInfo, Observation
 from ttsjax.sim import depth as depth_lib
+from ttsjax.sim import frames
 from ttsjax.world import text
 
 SMALL = dict(dim=32, heads=2, hidden=64, cnn_channels=(8, 16, 16), components=3)
@@ -40,9 +41,9 @@ def test_frames_and_expert_label_by_hand():
     np.testing.assert_allclose(demos.expert_waypoint(path, np.array([3.0, 1, 10])), [10, 1, 10], atol=1e-9)
     np.testing.assert_allclose(demos.expert_waypoint(path, np.array([9.0, 9, 10])), [10, 10, 10])  # clipped
     # body frame: x forward, y left, z up. Facing +y (yaw 90 deg): world +y is forward, world -x is left.
-    b = demos.world_to_body(np.array([7.0, 1, 2]), math.pi / 2, xp=np)
+    b = frames.world_to_body(np.array([7.0, 1, 2]), math.pi / 2, xp=np)
     np.testing.assert_allclose(b, [1, -7, 2], atol=1e-9)
-    np.testing.assert_allclose(demos.body_to_world(b, math.pi / 2, xp=np), [7, 1, 2], atol=1e-9)
+    np.testing.assert_allclose(frames.body_to_world(b, math.pi / 2, xp=np), [7, 1, 2], atol=1e-9)
     assert demos.path_heading(np.array([[0.0, 0, 5], [0, 0, 14], [0, 9, 14]]), 1.0, 0.0) == pytest.approx(math.pi / 2)
 
 
@@ -59,7 +60,7 @@ def test_demos_shapes_and_labels(data):
     for i in range(n):
         ep = eps[data["episode"][i]]
         wp = demos.expert_waypoint(np.asarray(ep.reference_path, float), data["position"][i].astype(float))
-        want = demos.world_to_body(wp - data["position"][i], data["yaw"][i], xp=np)
+        want = frames.world_to_body(wp - data["position"][i], data["yaw"][i], xp=np)
         np.testing.assert_allclose(data["label"][i], want, atol=1e-3)
     np.testing.assert_allclose(data["position"][0], eps[0].start_pos, atol=1e-5)
     np.testing.assert_array_equal(data["instruction"][0], text.encode(eps[0].instruction))

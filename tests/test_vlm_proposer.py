@@ -11,9 +11,9 @@ from vlm_server import ScriptedServer, default_reply
 from ttsjax.cli import vlm_args as cli_args
 from ttsjax.evaluation.loop import EvalConfig, evaluate
 from ttsjax.policy.proposers import ProposerUnavailable
-from ttsjax.policy.vlm import prompts, store
+from ttsjax.policy.vlm import store
 from ttsjax.policy.vlm.proposer import OpenAIProposer, ReplayProposer, estimate_cost
-from ttsjax.sim import render
+from ttsjax.sim import frames, render
 from ttsjax.world import episodes
 
 FAST = {"timeout": 1.0, "max_retries": 1, "backoff": 0.01, "backoff_max": 0.02}
@@ -30,15 +30,15 @@ def _obs(ids=("ts-00001", ""), res=8):
 def _expected(seed, index, obs, b, refine=False):
     body = json.loads(default_reply({"seed": seed, "messages": [{"content": "x" if not refine else
                                                                  "reconsider"}]}, index))
-    return prompts.body_to_world([body["x"], body["y"], body["z"]], obs["position"][b], obs["yaw"][b])
+    return frames.instruction_to_world([body["x"], body["y"], body["z"]], obs["position"][b], obs["yaw"][b])
 
 
 def test_frames_roundtrip():
     p, yaw = np.array([1.0, 2.0, 3.0]), 0.7
-    world = prompts.body_to_world([[5.0, 0, 0], [0, 2.0, 1.0]], p, yaw)
+    world = frames.instruction_to_world([[5.0, 0, 0], [0, 2.0, 1.0]], p, yaw)
     assert world[0] == pytest.approx(p + [5 * np.cos(yaw), 5 * np.sin(yaw), 0])
     assert world[1] == pytest.approx(p + [2 * np.sin(yaw), -2 * np.cos(yaw), 1])  # right of the heading
-    assert prompts.world_to_body(world, p, yaw) == pytest.approx(np.array([[5.0, 0, 0], [0, 2, 1]]))
+    assert frames.world_to_instruction(world, p, yaw) == pytest.approx(np.array([[5.0, 0, 0], [0, 2, 1]]))
 
 
 def test_batch_propose_and_refine(tmp_path):
@@ -64,7 +64,7 @@ def test_batch_propose_and_refine(tmp_path):
         ref, tok2 = prop.refine_batch(obs, cands, 1)
         new = s.requests[n0:]
         assert len(new) == 6 and all(r.get("n", 1) == 1 for r in new)
-        plan = prompts.world_to_body(cands[0, 0], obs["position"][0], obs["yaw"][0])
+        plan = frames.world_to_instruction(cands[0, 0], obs["position"][0], obs["yaw"][0])
         quoted = f"An initial plan was to move towards [{plan[0]:.2f}, {plan[1]:.2f}, {plan[2]:.2f}]"
         assert any(quoted in r["messages"][-1]["content"] for r in new)
         assert all(r["messages"][-1]["content"].startswith("Wait, let's reconsider.") for r in new)
@@ -91,11 +91,11 @@ def test_malformed_and_out_of_range_replies_fall_back_and_count():
         pos, yaw = obs["position"][0], obs["yaw"][0]
         cands, _ = prop.propose_batch(obs, 3)
         assert np.array_equal(cands[0, 0], pos) and np.array_equal(cands[0, 1], pos)   # hover fallback
-        assert cands[0, 2] == pytest.approx(prompts.body_to_world([2, 0, 0], pos, yaw), abs=1e-5)
+        assert cands[0, 2] == pytest.approx(frames.instruction_to_world([2, 0, 0], pos, yaw), abs=1e-5)
         ref, _ = prop.refine_batch(obs, cands, 1)
         assert np.array_equal(ref[0, 2], cands[0, 2])                                    # plan under review kept
         for i in (0, 1):
-            assert ref[0, i] == pytest.approx(prompts.body_to_world([3, 0, 0], pos, yaw), abs=1e-5)
+            assert ref[0, i] == pytest.approx(frames.instruction_to_world([3, 0, 0], pos, yaw), abs=1e-5)
         st = prop.stats()["parse"]
         assert st["propose.no_waypoint"] == 1 and st["propose.out_of_range"] == 1 and st["propose.ok"] == 1
         assert st["refine.ok"] == 2 and st["refine.no_waypoint"] == 1 and st["no_waypoint"] == 2

@@ -15,7 +15,7 @@ episodes), the L1 hint (`assistant.stage_hint("L1", ...)`), the world bearing of
 evaluator computes it) and the instruction token ids (`ttsjax.world.text.encode`).
 Label: the expert waypoint = the reference-path point `lookahead` (8) m of arc length beyond the path point
 nearest to the pose (clipped at the path's end), relative to the pose, in the BODY frame:
-x forward, y LEFT, z up (`world_to_body`).
+x forward, y LEFT, z up (`ttsjax.sim.frames.world_to_body`).
 
 `load_or_build(cfg)` caches the arrays as a .npz under `cache_dir()` ($TTSJAX_CACHE or ~/.cache/ttsjax),
 keyed by the config's hash; nothing is committed.
@@ -38,28 +38,13 @@ import numpy as np
 
 from ttsjax.sim import assistant, collision
 from ttsjax.sim import depth as depth_lib
+from ttsjax.sim.frames import world_to_body
 from ttsjax.world import episodes as episodes_lib
 from ttsjax.world import maps, text
 from ttsjax.world.scene import Geoms
 
 TRAIN_SPLIT = "train"
 EVAL_SPLITS = ("ts", "uo", "um", "ci_ts", "ci_uo", "ci_um")
-
-
-# ------------------------------------------------------------------------------------------ frames
-
-def world_to_body(vec, yaw, xp=jnp):
-    """World vector(s) (..., 3) -> body frame (x forward, y left, z up) at heading `yaw` (...)."""
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    x, y, z = vec[..., 0], vec[..., 1], vec[..., 2]
-    return xp.stack([c * x + s * y, -s * x + c * y, z], -1)
-
-
-def body_to_world(vec, yaw, xp=jnp):
-    """Body vector(s) (..., 3) -> world frame."""
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    x, y, z = vec[..., 0], vec[..., 1], vec[..., 2]
-    return xp.stack([c * x - s * y, s * x + c * y, z], -1)
 
 
 def instruction_bearing_world(ep) -> np.ndarray:

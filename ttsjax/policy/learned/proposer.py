@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ttsjax.policy.learned import cma
 from ttsjax.policy.learned import train as train_lib
-from ttsjax.policy.learned.demos import body_to_world, world_to_body
+from ttsjax.sim.frames import body_to_world, world_to_body
 
 
 @functools.lru_cache(maxsize=4)

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 
 from ttsjax.policy.learned import cma
-from ttsjax.policy.learned.demos import world_to_body
+from ttsjax.sim.frames import world_to_body
 from ttsjax.world import text
 from ttsjax.world.paths import SCENES_DIR
 
@@ -217,8 +217,8 @@ def fit_score_weights(data: dict, cfg: cma.CMAConfig, params, *, safety: str = "
     the normalised weights, and top-1 accuracy / mean distance to the expert of the argmax pick for the fitted
     and the paper's (0.5, 0.3, 0.2, alpha 10) settings, on the train poses used and on held-out val poses."""
     from ttsjax.policy import scoring
-    from ttsjax.policy.learned.demos import body_to_world
     from ttsjax.sim import depth as depth_lib
+    from ttsjax.sim.frames import body_to_world
     from ttsjax.world import episodes as episodes_lib
 
     eps = episodes_lib.load_split("train")

@@ -9,8 +9,8 @@ Refinement round r: the first-pass messages, the plan under review as the assist
 current view, re-evaluate and give a better plan."
 
 Frames: the reply is a body-frame waypoint relative to the UAV, metres: x forward (the heading), y right,
-z up, the instruction's own convention ("your front as the x-axis and your right as the y-axis").
-`body_to_world` / `world_to_body` convert with the pose (position, yaw about +z from +x).
+z up, the instruction's own convention ("your front as the x-axis and your right as the y-axis"), which
+`ttsjax.sim.frames` calls the instruction frame (`instruction_to_world` / `world_to_instruction`).
 Numbers in prompts are rounded to 0.01 m / 0.1 degree, so a prompt (and its record key) is reproducible.
 """
 
@@ -34,22 +34,6 @@ SAFETY_NOTICE = ("Safety notice: keep clear of buildings, trees and poles, and d
 REFINE = ("Wait, let's reconsider. An initial plan was to move towards [{x:.2f}, {y:.2f}, {z:.2f}]. Based on the "
           "instruction and the current view, re-evaluate and give a better plan. "
           'Reply with JSON only: {{"x": <number>, "y": <number>, "z": <number>}}.')
-
-
-def body_to_world(body, position, yaw) -> np.ndarray:
-    """(..., 3) body-frame offsets (x forward, y right, z up) -> world points."""
-    b = np.asarray(body, np.float64)
-    c, s = math.cos(float(yaw)), math.sin(float(yaw))
-    dx = b[..., 0] * c + b[..., 1] * s
-    dy = b[..., 0] * s - b[..., 1] * c
-    return np.asarray(position, np.float64) + np.stack([dx, dy, b[..., 2]], -1)
-
-
-def world_to_body(point, position, yaw) -> np.ndarray:
-    """(..., 3) world points -> body-frame offsets from `position` (inverse of `body_to_world`)."""
-    d = np.asarray(point, np.float64) - np.asarray(position, np.float64)
-    c, s = math.cos(float(yaw)), math.sin(float(yaw))
-    return np.stack([d[..., 0] * c + d[..., 1] * s, d[..., 0] * s - d[..., 1] * c, d[..., 2]], -1)
 
 
 def image_part(png: bytes) -> dict:

@@ -5,9 +5,10 @@ One decision for a batch of B episodes: `propose_batch(obs, n)` sends one logica
 n replies (one HTTP request with `n`, or n seeded requests where the server lacks `n`); each of the Ser - 1
 `refine_batch` rounds sends one call per candidate (its own conversation: the first prompt, the plan under
 review, the self-reflective prompt). All calls of a round go out together, `max_concurrency` at a time.
-Replies are body-frame waypoints (x forward, y right, z up, metres; `prompts.body_to_world`); unusable replies
-are counted per reason (`stats()["parse"]`) and replaced by hover (the current position) in the first pass and
-by the plan under review in refinement. Slots with episode_id "" (no episode) are skipped.
+Replies are waypoints in the instruction frame (x forward, y right, z up, metres;
+`ttsjax.sim.frames.instruction_to_world`); unusable replies are counted per reason (`stats()["parse"]`) and
+replaced by hover (the current position) in the first pass and by the plan under review in refinement. Slots
+with episode_id "" (no episode) are skipped.
 
 Images (`image_source`): "rgb" renders the five views with MuJoCo's renderer (`ttsjax.sim.render`, needs GL);
 "depth" sends the observation's depth views as grayscale PNGs (near = bright, log scale), which needs no GL;
@@ -26,7 +27,7 @@ import numpy as np
 from ttsjax.policy.proposers import HINTS
 from ttsjax.policy.vlm import parse, prompts, store
 from ttsjax.policy.vlm.client import Call, ChatClient, Completion
-from ttsjax.sim import render
+from ttsjax.sim import frames, render
 from ttsjax.world import episodes as episodes_lib
 
 IMAGE_SOURCES = ("auto", "rgb", "depth")
@@ -148,7 +149,7 @@ class _VLMProposer:
             for i in range(n):
                 xyz = self._read(comp, i, "propose")
                 if xyz is not None:
-                    cands[b, i] = prompts.body_to_world(xyz, pos[b], yaw)
+                    cands[b, i] = frames.instruction_to_world(xyz, pos[b], yaw)
                 tokens[b, i] = comp.tokens[i] if i < len(comp.tokens) else 0
             self._positions.setdefault(obs["episode_id"][b], {})[int(obs["step"][b])] = pos[b].copy()
         return cands.astype(np.float32), tokens
@@ -164,7 +165,7 @@ class _VLMProposer:
             eid, step, yaw = obs["episode_id"][b], int(obs["step"][b]), float(obs["yaw"][b])
             first = self._first_messages(obs, b)
             for i in range(n):
-                plan = prompts.world_to_body(cands_in[b, i], pos[b], yaw)
+                plan = frames.world_to_instruction(cands_in[b, i], pos[b], yaw)
                 calls.append(Call(prompts.refine_messages(first, plan), n=1,
                                   seed=self._seed(eid, step, round_index, i),
                                   meta={"episode_id": eid, "step": step, "phase": "refine", "round": int(round_index),
@@ -173,7 +174,7 @@ class _VLMProposer:
         for (b, i), comp in zip(where, self._answer(calls), strict=True):
             xyz = self._read(comp, 0, "refine")
             if xyz is not None:
-                out[b, i] = prompts.body_to_world(xyz, pos[b], float(obs["yaw"][b]))
+                out[b, i] = frames.instruction_to_world(xyz, pos[b], float(obs["yaw"][b]))
             tokens[b, i] = comp.tokens[0] if comp.tokens else 0
         return out.astype(np.float32), tokens
 
