@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from ttsjax.sim import collision as C  # noqa: E402
 from ttsjax.sim import depth as D  # noqa: E402
+from ttsjax.world.files import atomic_write_text  # noqa: E402
 from ttsjax.world.scene import load_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,9 +151,7 @@ def main():
               "jax": jax.__version__, "mujoco": mujoco.__version__, "cpus": os.cpu_count(),
               "machine": platform.processor() or platform.machine(), "backend": jax.default_backend()}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(args.out).with_suffix(".tmp")
-    tmp.write_text(json.dumps({"config": config, "depth": rows, "first_collision": coll}, indent=1))
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps({"config": config, "depth": rows, "first_collision": coll}, indent=1))
     print("wrote", args.out)
 
 

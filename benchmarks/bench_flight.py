@@ -30,6 +30,7 @@ import numpy as np  # noqa: E402
 
 from ttsjax.sim.flight import UAVState, make_flight  # noqa: E402
 from ttsjax.sim.quadrotor import ControllerGains, QuadParams, flight_model  # noqa: E402
+from ttsjax.world.files import atomic_write_text  # noqa: E402
 
 MJX_CHUNK = 2048
 NOT_NEEDED_IN_MJX_STEP = (
@@ -154,9 +155,7 @@ def main():
     )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    atomic_write_text(out, json.dumps(result, indent=2))
     print(f"wrote {out}")
 
 

@@ -14,6 +14,7 @@ import sys
 
 from ttsjax.world import citygen, maps
 from ttsjax.world import scene as sc
+from ttsjax.world.files import atomic_write_text
 
 # (name, style, seed, role): two maps of each seen style, one of each unseen-only style, plus Helsinki.
 PROCEDURAL = [(f"{style}_{k}", style, k, "seen") for style in citygen.SEEN_STYLES for k in (0, 1)]
@@ -68,9 +69,7 @@ def main(argv=None) -> int:
                 stale.append(fname)
         else:
             maps.MAPS_DIR.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+            atomic_write_text(path, text)
     for n, (s, e) in built.items():
         print(
             f"{n:14s} {s.style:13s} {e['role']:6s} {len(s.geoms):5d} geoms  "

@@ -8,16 +8,16 @@ Layout of `out_dir`:
   episodes/part-NNNNN.parquet     staged batches not yet consolidated (empty after a clean finish)
   decisions/part-NNNNN.parquet    the same batches' decisions
 
-Every file is written to a temporary name in the same folder and moved into place with `os.replace`, so a
-reader (or a crash) never sees a half-written file. A batch is committed by its episodes part, written
-after its decisions part: an episode is done iff its id is in episodes.parquet or in an episodes part.
+Every file is written to a temporary name in the same folder and moved into place with `os.replace`
+(`ttsjax.world.files`), so a reader (or a crash) never sees a half-written file. A batch is committed by its
+episodes part, written after its decisions part: an episode is done iff its id is in episodes.parquet or in an
+episodes part.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ttsjax.evaluation import metrics as M
+from ttsjax.world.files import TMP_PATTERN, atomic_write
 
 XYZ = pa.list_(pa.float64(), 3)
 DEFAULT_IGNORED_CONFIG_KEYS = frozenset({"resume", "overwrite", "out_dir", "notes"})
@@ -36,21 +37,7 @@ class ConfigMismatchError(ValueError):
     """Raised when resuming a run whose stored config differs in fields that change results."""
 
 
-# ---- atomic writes -------------------------------------------------------------------------------------
-
-def atomic_write(path: Path, write) -> None:
-    """Calls write(tmp_path), then moves tmp_path over `path`; on any error the old file stays intact."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
+# ---- atomic writes (`ttsjax.world.files.atomic_write`, also used by `ttsjax.sweep` as `results.atomic_write`)
 
 def _write_json(path: Path, obj) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n"))
@@ -324,7 +311,7 @@ class RunWriter:
                 (self.out_dir / name).unlink(missing_ok=True)
         for sub in ("episodes", "decisions"):
             (self.out_dir / sub).mkdir(parents=True, exist_ok=True)
-        for tmp in self.out_dir.rglob(".*.tmp-*"):  # leftovers of a killed writer
+        for tmp in self.out_dir.rglob(TMP_PATTERN):  # leftovers of a killed writer
             tmp.unlink(missing_ok=True)
         ep_names = {p.name for p in _parts(self.out_dir / "episodes")}
         for p in _parts(self.out_dir / "decisions"):  # decisions of a batch that never committed

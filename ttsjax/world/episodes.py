@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ttsjax.world import objects, planner
+from ttsjax.world import files, objects, planner
 from ttsjax.world import scene as sc
 from ttsjax.world.paths import SCENES_DIR
 
@@ -351,9 +351,7 @@ def save_episodes(path, episodes) -> None:
     buf = io.BytesIO()
     with gzip.GzipFile(filename="", mode="wb", fileobj=buf, mtime=0, compresslevel=9) as f:
         f.write(body)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    files.atomic_write_bytes(path, buf.getvalue())
 
 
 def split_path(name: str) -> Path:

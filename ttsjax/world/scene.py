@@ -32,6 +32,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ttsjax.world import files
+
 SCENE_FORMAT = "ttsjax.scene/1"
 
 # MuJoCo `mjtGeom` values (mjGEOM_SPHERE, ...), spelled out so the world layer needs no MuJoCo import;
@@ -251,12 +253,10 @@ def _round(a, nd: int = 4) -> list:
 
 
 def save_scene(scene: Scene, path: str | os.PathLike) -> None:
-    """Write a scene file atomically (write to a temporary file, then rename)."""
+    """Write a scene file atomically (`ttsjax.world.files.atomic_write`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(scene.to_dict(), separators=(",", ":")))
-    os.replace(tmp, path)
+    files.atomic_write_text(path, json.dumps(scene.to_dict(), separators=(",", ":")))
 
 
 def load_scene(path: str | os.PathLike) -> Scene:

@@ -40,7 +40,7 @@ from ttsjax.sim import assistant, collision
 from ttsjax.sim import depth as depth_lib
 from ttsjax.sim.frames import world_to_body
 from ttsjax.world import episodes as episodes_lib
-from ttsjax.world import maps, text
+from ttsjax.world import files, maps, text
 from ttsjax.world.scene import Geoms
 
 TRAIN_SPLIT = "train"
@@ -257,9 +257,11 @@ def load_or_build(cfg: DemoConfig = DemoConfig(), log=print) -> dict:
         return data
     data = build_demos(cfg, log=log)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **data)
-    os.replace(tmp, path)
+    def write(tmp):
+        with open(tmp, "wb") as fh:  # a file object: np.savez would append ".npz" to a path without it
+            np.savez(fh, **data)
+
+    files.atomic_write(path, write)
     if log:
         log(f"demos: built {len(data['label'])} samples in {float(data['build_seconds']):.1f} s -> {path}")
     return data
