@@ -18,6 +18,7 @@ import numpy as np
 
 from ttsjax.world import episodes as E
 from ttsjax.world import maps
+from ttsjax.world import splits as S
 
 
 def stats(eps: list[E.Episode]) -> dict:
@@ -50,7 +51,7 @@ def main() -> None:
     manifest_path = E.EPISODES_DIR / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {"splits": {}}
     manifest["generator"] = {
-        "gen_config": dataclasses.asdict(E.GenConfig()),
+        "gen_config": dataclasses.asdict(S.GenConfig()),
         "maps": {m: maps.map_info(m)["role"] for m in maps.list_maps()},
         "map_sha256": map_hashes(),
     }
@@ -58,7 +59,7 @@ def main() -> None:
     before = map_hashes()
     for name in args.splits:
         t0 = time.perf_counter()
-        eps = E.generate_split(name, processes=args.processes)
+        eps = S.generate_split(name, processes=args.processes)
         dt = time.perf_counter() - t0
         E.save_episodes(E.split_path(name), eps)
         built[name] = eps
@@ -72,7 +73,7 @@ def main() -> None:
         ):
             continue
         parent = built.get(spec.parent) or E.load_episodes(E.split_path(spec.parent))
-        eps = E.generate_split(name, parent=parent)
+        eps = S.generate_split(name, parent=parent)
         E.save_episodes(E.split_path(name), eps)
         manifest["splits"][name] = {"parent": spec.parent, **stats(eps)}
         print(name, json.dumps(manifest["splits"][name]), flush=True)

@@ -13,6 +13,7 @@ import pytest
 from ttsjax.world import episodes as E
 from ttsjax.world import maps, objects
 from ttsjax.world import scene as sc
+from ttsjax.world import splits as S
 
 PROBE = 0.05  # radius of the MuJoCo probe sphere, added back to its distances
 CLEARANCE = 1.0  # the planner's guarantee (UAV radius 0.3 m + 0.7 m); the committed paths keep 2 m
@@ -138,14 +139,14 @@ def test_split_sizes_roles_and_object_splits():
 
 
 def test_generation_is_deterministic():
-    jobs = {j[1]: j for j in E.split_jobs("ts")}
+    jobs = {j[1]: j for j in S.split_jobs("ts")}
     committed = E.load_split("ts")
     for i in (3, 1001):
-        assert E.generate_episode(*jobs[i]).to_dict() == committed[i].to_dict()
+        assert S.generate_episode(*jobs[i]).to_dict() == committed[i].to_dict()
     um = E.load_split("um")
-    job = E.split_jobs("um")[17]
-    assert E.generate_episode(*job).to_dict() == um[17].to_dict()
-    ci = E.generate_split("ci_uo", parent=E.load_split("uo"))
+    job = S.split_jobs("um")[17]
+    assert S.generate_episode(*job).to_dict() == um[17].to_dict()
+    ci = S.generate_split("ci_uo", parent=E.load_split("uo"))
     assert [e.to_dict() for e in ci] == [e.to_dict() for e in E.load_split("ci_uo")]
 
 
@@ -245,3 +246,13 @@ def test_episodes_were_built_against_the_committed_maps():
     for name in maps.list_maps():
         digest = hashlib.sha256((maps.MAPS_DIR / maps.map_info(name)["file"]).read_bytes()).hexdigest()
         assert built.get(name) == digest, f"map {name!r} changed: rerun experiments/build_episodes.py"
+
+
+def test_world_modules_stay_small():
+    """STYLE: no module over 500 lines (episodes.py was 666 before split generation moved to splits.py)."""
+    from pathlib import Path
+
+    import ttsjax.world
+
+    sizes = {p.name: len(p.read_text().splitlines()) for p in Path(ttsjax.world.__file__).parent.glob("*.py")}
+    assert {n: k for n, k in sizes.items() if k > 500} == {}

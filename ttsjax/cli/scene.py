@@ -51,6 +51,7 @@ class SceneCliError(Exception):
 def _episodes(split: str):
     """The episodes of `split`; a CI split without a committed file is drawn from its committed parent."""
     from ttsjax.world import episodes as E
+    from ttsjax.world import splits as splits_lib
 
     if split not in E.SPLITS:
         raise SceneCliError(f"unknown split {split!r}; valid splits: {', '.join(E.SPLITS)}")
@@ -61,7 +62,7 @@ def _episodes(split: str):
             raise SceneCliError(str(e)) from None
     parent = E.SPLITS[split].parent
     if parent is not None and E.split_path(parent).exists():
-        return E.generate_split(split, parent=E.load_split(parent))
+        return splits_lib.generate_split(split, parent=E.load_split(parent))
     have = [n for n in E.SPLITS if E.split_path(n).exists()]
     raise SceneCliError(f"split {split!r} has no episode file ({E.split_path(split)}); build it with "
                         f"`python experiments/build_episodes.py`; splits with files: "
