@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from ttsjax.world import scene as sc
+from ttsjax.world.citybuild import VEHICLE_PAINT, CityBuilder, street_lines
 
 SEEN_STYLES = ("downtown", "suburb", "industrial", "park")
 UNSEEN_STYLES = ("harbour", "old_town")
@@ -44,114 +45,6 @@ STYLE_CATEGORIES = {
     "old_town": ("building", "tree", "pole", "furniture", "misc"),
 }
 
-_FACADES = np.array(
-    [
-        (0.62, 0.6, 0.57),
-        (0.72, 0.68, 0.6),
-        (0.55, 0.57, 0.6),
-        (0.45, 0.47, 0.52),
-        (0.66, 0.52, 0.42),
-        (0.58, 0.42, 0.34),
-        (0.8, 0.77, 0.7),
-        (0.5, 0.52, 0.5),
-    ]
-)
-_VEHICLE_PAINT = np.array(
-    [
-        (0.2, 0.3, 0.6),
-        (0.35, 0.35, 0.38),
-        (0.75, 0.75, 0.75),
-        (0.15, 0.15, 0.15),
-        (0.45, 0.15, 0.15),
-        (0.25, 0.4, 0.3),
-    ]
-)
-
-
-class _Builder:
-    """Collects primitive geoms; positions are world metres, yaw radians about +z."""
-
-    def __init__(self, rng: np.random.Generator):
-        self.rng = rng
-        self.rows: list[tuple] = []
-
-    def add(self, kind, pos, size, category, rgba=None, yaw=0.0):
-        rgba = tuple(rgba) + (1.0,) * (4 - len(rgba)) if rgba is not None else sc.CATEGORY_RGBA[category]
-        self.rows.append(
-            (
-                sc.GEOM_TYPES[kind],
-                tuple(pos),
-                tuple(size) + (0.0,) * (3 - len(size)),
-                tuple(sc.yaw_quat(yaw)),
-                rgba,
-                sc.CATEGORIES.index(category),
-            )
-        )
-
-    def box(self, x, y, hx, hy, hz, category="building", rgba=None, yaw=0.0, z0=0.0):
-        self.add("box", (x, y, z0 + hz), (hx, hy, hz), category, rgba, yaw)
-
-    def cylinder(self, x, y, r, hz, category, rgba=None, z0=0.0):
-        self.add("cylinder", (x, y, z0 + hz), (r, hz), category, rgba)
-
-    def facade(self):
-        return _FACADES[self.rng.integers(len(_FACADES))] * self.rng.uniform(0.9, 1.05)
-
-    def building(self, cx, cy, lx, ly, h, max_yaw=0.0, rgba=None):
-        """A box building inside the lot of half-size (lx, ly) about (cx, cy), turned by up to max_yaw."""
-        yaw = float(self.rng.uniform(-max_yaw, max_yaw)) if max_yaw > 0 else 0.0
-        c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
-        # Shrink so the turned footprint's bounding box stays inside the lot (streets stay clear).
-        det = c * c - s * s
-        hx, hy = lx, ly
-        if det > 0.2:
-            hx, hy = (c * lx - s * ly) / det, (c * ly - s * lx) / det
-        if min(hx, hy) < 0.3 * min(lx, ly):
-            yaw, hx, hy = 0.0, lx, ly
-        self.box(cx, cy, hx, hy, h / 2, "building", self.facade() if rgba is None else rgba, yaw)
-
-    def tree(self, x, y, height=None):
-        h = height or float(self.rng.uniform(5.0, 11.0))
-        r = float(self.rng.uniform(0.22, 0.35) * h / 4)
-        crown = float(self.rng.uniform(0.25, 0.33) * h)
-        trunk = h - 1.4 * crown
-        self.cylinder(x, y, min(r, 0.5), trunk / 2, "tree", (0.35, 0.24, 0.14))
-        green = np.array((0.18, 0.45, 0.15)) * self.rng.uniform(0.8, 1.2)
-        self.add("sphere", (x, y, trunk + crown * 0.8), (crown,), "tree", green)
-
-    def light(self, x, y, h=8.0):
-        self.cylinder(x, y, 0.12, h / 2, "pole")
-
-    def vehicle(self, x, y, yaw, large=False):
-        hx, hy, hz = (5.0, 1.25, 1.6) if large else (2.2, 0.9, 0.75)
-        paint = _VEHICLE_PAINT[self.rng.integers(len(_VEHICLE_PAINT))]
-        self.box(x, y, hx, hy, hz, "vehicle", paint, yaw)
-
-    def bench(self, x, y, yaw):
-        self.box(x, y, 0.9, 0.3, 0.25, "furniture", (0.4, 0.3, 0.22), yaw)
-
-    def bin(self, x, y):
-        self.cylinder(x, y, 0.3, 0.5, "furniture", (0.3, 0.3, 0.3))
-
-    def geoms(self) -> sc.Geoms:
-        if not self.rows:
-            return sc.Geoms.empty()
-        t, p, s, q, c, k = zip(*self.rows, strict=True)
-        return sc.Geoms.from_rows(type=t, pos=p, quat=q, size=s, rgba=c, category=k)
-
-
-def street_lines(
-    size: float, block: float, width: float, jitter: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Street centre coordinates along one axis: the two border streets and jittered interior ones."""
-    lo, hi = -size / 2 + width / 2, size / 2 - width / 2
-    n = max(1, int(round((hi - lo) / (block + width))))
-    lines = np.linspace(lo, hi, n + 1)
-    step = (hi - lo) / n
-    lines[1:-1] += rng.uniform(-jitter, jitter, n - 1) * step
-    return lines
-
-
 def _blocks(xs, ys, width):
     """(x0, y0, x1, y1) of each block between the streets."""
     return [
@@ -161,7 +54,7 @@ def _blocks(xs, ys, width):
     ]
 
 
-def _street_furniture(b: _Builder, xs, ys, width, size, light_every, car_prob, furniture_prob):
+def _street_furniture(b: CityBuilder, xs, ys, width, size, light_every, car_prob, furniture_prob):
     """Lights along both kerbs of every street, parked cars at the kerbs, benches and bins by the kerb."""
     rng = b.rng
     for axis, lines in ((0, xs), (1, ys)):
@@ -196,7 +89,7 @@ def _lots(x0, y0, x1, y1, nx, ny, gap):
             yield x0 + wx / 2 + i * (wx + gap), y0 + wy / 2 + j * (wy + gap), wx / 2, wy / 2
 
 
-def _plaza(b: _Builder, x0, y0, x1, y1, n_trees):
+def _plaza(b: CityBuilder, x0, y0, x1, y1, n_trees):
     rng = b.rng
     cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
     b.cylinder(cx, cy, 4.0, 0.6, "misc", (0.7, 0.7, 0.72))  # fountain basin
@@ -208,7 +101,7 @@ def _plaza(b: _Builder, x0, y0, x1, y1, n_trees):
         b.bench(cx + 9 * math.cos(a), cy + 9 * math.sin(a), a + math.pi / 2)
 
 
-def _downtown(b: _Builder, size):
+def _downtown(b: CityBuilder, size):
     rng, w = b.rng, 20.0
     xs, ys = street_lines(size, 70, w, 0.15, rng), street_lines(size, 70, w, 0.15, rng)
     for x0, y0, x1, y1 in _blocks(xs, ys, w):
@@ -226,7 +119,7 @@ def _downtown(b: _Builder, size):
     _street_furniture(b, xs, ys, w, size, 30.0, 0.45, 0.3)
 
 
-def _suburb(b: _Builder, size):
+def _suburb(b: CityBuilder, size):
     rng, w = b.rng, 14.0
     xs, ys = street_lines(size, 90, w, 0.2, rng), street_lines(size, 70, w, 0.2, rng)
     for x0, y0, x1, y1 in _blocks(xs, ys, w):
@@ -255,7 +148,7 @@ def _suburb(b: _Builder, size):
                 b.tree(x, y) if rng.uniform() < 0.6 else b.light(x, y, 7.0)
 
 
-def _industrial(b: _Builder, size):
+def _industrial(b: CityBuilder, size):
     rng, w = b.rng, 24.0
     xs, ys = street_lines(size, 130, w, 0.15, rng), street_lines(size, 110, w, 0.15, rng)
     for x0, y0, x1, y1 in _blocks(xs, ys, w):
@@ -292,14 +185,14 @@ def _industrial(b: _Builder, size):
                 y = y0 + 9 + j * 8
                 for x in np.arange(x0 + 12, x1 - 10, 16.0):
                     stack = int(rng.integers(1, 5))
-                    paint = _VEHICLE_PAINT[rng.integers(len(_VEHICLE_PAINT))] * 1.2
+                    paint = VEHICLE_PAINT[rng.integers(len(VEHICLE_PAINT))] * 1.2
                     b.box(float(x), float(y), 6.1, 1.22, 1.3 * stack, "misc", np.clip(paint, 0, 1))
         for _ in range(int(rng.integers(0, 3))):  # lorries in the yards
             b.vehicle(rng.uniform(x0 + 8, x1 - 8), y0 + 3, 0.0, large=True)
     _street_furniture(b, xs, ys, w, size, 40.0, 0.3, 0.0)
 
 
-def _park(b: _Builder, size):
+def _park(b: CityBuilder, size):
     rng, w = b.rng, 16.0
     inner = size / 2 - 60.0  # the park is the square |x|, |y| < inner; buildings in the ring outside it
     xs = np.array([-size / 2 + w / 2, -inner - w / 2, inner + w / 2, size / 2 - w / 2])
@@ -347,7 +240,7 @@ def _park(b: _Builder, size):
     _street_furniture(b, xs, xs, w, size, 30.0, 0.4, 0.2)
 
 
-def _harbour(b: _Builder, size):
+def _harbour(b: CityBuilder, size):
     rng, w = b.rng, 20.0
     quay = size / 2 - 150.0  # land for x < quay, water (open ground) beyond
     land = size - 150.0
@@ -361,7 +254,7 @@ def _harbour(b: _Builder, size):
             for j in range(int((y1 - y0 - 8) // 7)):
                 for x in np.arange(x0 + 10, x1 - 8, 15.0):
                     stack = int(rng.integers(1, 5))
-                    paint = np.clip(_VEHICLE_PAINT[rng.integers(len(_VEHICLE_PAINT))] * 1.3, 0, 1)
+                    paint = np.clip(VEHICLE_PAINT[rng.integers(len(VEHICLE_PAINT))] * 1.3, 0, 1)
                     b.box(float(x), y0 + 6 + j * 7, 6.1, 1.22, 1.3 * stack, "misc", paint)
     # Gantry cranes on the quay: two legs, a beam at 40 m, a boom over the water.
     for y in np.arange(-size / 2 + 60, size / 2 - 40, float(rng.uniform(70, 90))):
@@ -374,7 +267,7 @@ def _harbour(b: _Builder, size):
     for y in np.linspace(-size / 2 + 70, size / 2 - 70, 4):
         hl, hw = float(rng.uniform(35, 55)), float(rng.uniform(8, 12))
         sx = quay + 40 + hw
-        hull = np.clip(_VEHICLE_PAINT[rng.integers(len(_VEHICLE_PAINT))], 0, 1)
+        hull = np.clip(VEHICLE_PAINT[rng.integers(len(VEHICLE_PAINT))], 0, 1)
         b.box(sx, y, hw, hl, 5.0, "misc", hull)
         b.box(sx, y - hl + 10, hw * 0.8, 7.0, 7.0, "misc", (0.9, 0.9, 0.9), z0=10.0)
     for y in np.arange(-size / 2 + 20, size / 2, 25.0):  # quay lights and bollards
@@ -383,7 +276,7 @@ def _harbour(b: _Builder, size):
     _street_furniture(b, xs[xs < quay - w], ys, w, size, 35.0, 0.4, 0.0)
 
 
-def _old_town(b: _Builder, size):
+def _old_town(b: CityBuilder, size):
     rng, w = b.rng, 12.0
     # Irregular streets: every band between two east-west streets has its own staggered north-south streets,
     # giving T-junctions and offset blocks instead of a grid.
@@ -463,7 +356,7 @@ def generate_city(style: str, seed: int, size: float | None = None, name: str | 
     if style not in _STYLE_FN:
         raise KeyError(f"unknown city style {style!r}; valid styles: {list(STYLES)}")
     size = float(size or STYLE_SIZE[style])
-    b = _Builder(np.random.default_rng([seed, STYLES.index(style)]))
+    b = CityBuilder(np.random.default_rng([seed, STYLES.index(style)]))
     _STYLE_FN[style](b, size)
     scene = sc.Scene(
         name=name or f"{style}_{seed}",
