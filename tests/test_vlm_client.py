@@ -118,6 +118,40 @@ def test_bounded_concurrency():
         assert len(outs) == 6 and all(o.error is None for o in outs) and peak[0] <= 2
 
 
+def test_requests_share_one_keep_alive_connection():
+    with ScriptedServer(statuses=[429, 200, 400]) as s:
+        c = _client(s, structured=False)
+        first = c.complete(Call(MSG, n=1, seed=0))  # 429 (retried), then a 200
+        second = c.complete(Call(MSG, n=1, seed=1))  # a 400: a counted failure, the connection stays usable
+        outs = [c.complete(Call(MSG, n=1, seed=i)) for i in range(2, 10)]
+        assert first.error is None and second.error.startswith("http_400") and all(o.error is None for o in outs)
+        assert len(s.requests) == 11 and s.connections == 1
+        c.close()
+
+
+def test_one_connection_per_thread_under_concurrency():
+    with ScriptedServer(delay=lambda k: 0.02) as s:
+        c = _client(s, max_concurrency=2)
+        for r in range(3):
+            outs = c.complete_many([Call(MSG, n=1, seed=10 * r + i) for i in range(6)])
+            assert all(o.error is None for o in outs)
+        assert len(s.requests) == 18 and s.connections <= 2
+        c.close()
+
+
+@pytest.mark.parametrize("announce", [False, True])
+def test_server_closing_the_connection_reconnects(announce):
+    """Every 3rd reply ends the connection, silently (an idle timeout: the client only finds out when it sends
+    the next request) or announced with "Connection: close". No request fails or counts as a retry."""
+    with ScriptedServer(close_every=3, announce_close=announce) as s:
+        c = _client(s)
+        outs = [c.complete(Call(MSG, n=1, seed=i)) for i in range(10)]
+        assert all(o.error is None for o in outs) and c.stats["retries"] == 0
+        assert [r["seed"] for r in s.requests] == list(range(10))  # each sent once: the server saw no resend
+        assert s.connections == 4  # requests 1-3, 4-6, 7-9, 10
+        c.close()
+
+
 def test_api_key_header(monkeypatch):
     seen = []
     with ScriptedServer() as s:

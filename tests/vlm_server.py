@@ -21,13 +21,18 @@ class ScriptedServer:
     """`reply(body, choice_index) -> str` content; `supports_n`: True, False (400 on n > 1) or "ignore"
     (answers one choice); `supports_schema`: False gives 400 to `response_format`; `statuses`: HTTP statuses
     returned by the first requests, in order (e.g. [429]); `delay(request_number) -> seconds` before answering;
-    `usage` = (prompt_tokens, completion_tokens per choice). `requests` holds the bodies received."""
+    `usage` = (prompt_tokens, completion_tokens per choice); `close_every` k > 0: the server closes the
+    connection after every k-th request, silently (as a keep-alive timeout does) or, with `announce_close`, with a
+    "Connection: close" header. `requests` holds the bodies received, `connections` counts accepted TCP
+    connections."""
 
     def __init__(self, reply=default_reply, supports_n=True, supports_schema=True, statuses=(), delay=None,
-                 usage=(100, 10)):
+                 usage=(100, 10), close_every=0, announce_close=False):
         self.reply, self.supports_n, self.supports_schema = reply, supports_n, supports_schema
         self.statuses, self.delay, self.usage = list(statuses), delay, usage
+        self.close_every, self.announce_close = close_every, announce_close
         self.requests: list[dict] = []
+        self.connections = 0
         self.lock = threading.Lock()
         server = self
 
@@ -37,6 +42,11 @@ class ScriptedServer:
             def log_message(self, *args):
                 pass
 
+            def setup(self):  # one handler per accepted connection; it serves every request sent on it
+                super().setup()
+                with server.lock:
+                    server.connections += 1
+
             def _send(self, status, obj):
                 data = json.dumps(obj).encode()
                 self.send_response(status)
@@ -44,6 +54,8 @@ class ScriptedServer:
                 self.send_header("Content-Length", str(len(data)))
                 if status == 429:
                     self.send_header("Retry-After", "0")
+                if self._closing and server.announce_close:
+                    self.send_header("Connection", "close")
                 self.end_headers()
                 self.wfile.write(data)
 
@@ -53,6 +65,9 @@ class ScriptedServer:
                     server.requests.append(body)
                     count = len(server.requests)
                     status = server.statuses.pop(0) if server.statuses else 200
+                self._closing = server.close_every > 0 and count % server.close_every == 0
+                if self._closing:
+                    self.close_connection = True
                 if server.delay is not None:
                     time.sleep(server.delay(count))
                 if status != 200:

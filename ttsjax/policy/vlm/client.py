@@ -9,6 +9,9 @@ sampled replies, with at most `max_concurrency` HTTP requests in flight. Per ser
 Retries: 429, 5xx, timeouts and connection errors are retried `max_retries` times with exponential backoff
 (`backoff * 2**attempt`, capped at `backoff_max`, honouring Retry-After up to the cap). `timeout` is the
 socket timeout of each connect/read, seconds.
+Connections: each thread keeps one keep-alive HTTP/1.1 connection to the server (a client talks to one host),
+so a run's thousands of requests do not each pay a TCP (and TLS) handshake; a connection the server closed
+while idle is reopened transparently (see `_exchange`).
 Failure policy: a request still failing after its retries with a connection error or a 5xx, or a 401/403/404
 (misconfiguration), raises `ttsjax.policy.proposers.ProposerUnavailable` (the server is gone: the evaluator stops
 cleanly and `--resume` continues). Other failures (timeouts, 429 after retries, other 4xx) are returned as a
@@ -121,6 +124,8 @@ class ChatClient:
         self._http = threading.BoundedSemaphore(self.max_concurrency)
         self._calls_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-call")
         self._sub_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-req")
+        self._local = threading.local()  # .conn: the thread's keep-alive connection (the host is the client's)
+        self._conns: set = set()  # every open connection, so close() can close them
         self.stats = {"http_requests": 0, "retries": 0, "failed_requests": 0}
 
     def params(self) -> dict:
@@ -128,8 +133,53 @@ class ChatClient:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens, **self.extra_body}
 
     # ---- one HTTP request ------------------------------------------------------------------------------
-    def _post(self, body: dict) -> dict:
+    def _connection(self) -> tuple[http.client.HTTPConnection, bool]:
+        """This thread's keep-alive connection to the server, and whether it has served a request before."""
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            return conn, True
         conn_cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
+        conn = conn_cls(self.host, self.port, timeout=self.timeout)
+        self._local.conn = conn
+        with self._lock:
+            self._conns.add(conn)
+        return conn, False
+
+    def _drop_connection(self) -> None:
+        conn = getattr(self._local, "conn", None)
+        if conn is not None:
+            self._local.conn = None
+            with self._lock:
+                self._conns.discard(conn)
+            conn.close()
+
+    def _exchange(self, data: bytes, headers: dict) -> tuple[int, str, str | None]:
+        """(status, body text, Retry-After header) of one POST over this thread's connection.
+
+        A reused connection that the server closed while it sat idle (keep-alive timeout, restart) fails before
+        any reply arrives; the request is then sent once more on a fresh connection, without counting as a
+        retry: it never reached the server. Any other failure drops the connection (its state is unknown) and
+        propagates to the retry policy of `_post_retrying`."""
+        while True:
+            conn, reused = self._connection()
+            try:
+                conn.request("POST", self.path, body=data, headers=headers)
+                resp = conn.getresponse()
+                text = resp.read().decode("utf-8", "replace")
+            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError,
+                    ConnectionAbortedError):
+                self._drop_connection()
+                if reused:
+                    continue
+                raise
+            except BaseException:
+                self._drop_connection()
+                raise
+            if resp.will_close:  # "Connection: close" or HTTP/1.0: the server ends it after this reply
+                self._drop_connection()
+            return resp.status, text, resp.getheader("Retry-After")
+
+    def _post(self, body: dict) -> dict:
         headers = {"Content-Type": "application/json"}
         if self.api_key:
             headers["Authorization"] = f"Bearer {self.api_key}"
@@ -137,20 +187,13 @@ class ChatClient:
         with self._http:
             with self._lock:
                 self.stats["http_requests"] += 1
-            conn = conn_cls(self.host, self.port, timeout=self.timeout)
-            try:
-                conn.request("POST", self.path, body=data, headers=headers)
-                resp = conn.getresponse()
-                text = resp.read().decode("utf-8", "replace")
-                if resp.status != 200:
-                    ra = resp.getheader("Retry-After")
-                    try:
-                        ra = float(ra) if ra is not None else None
-                    except ValueError:
-                        ra = None
-                    raise _HTTPError(resp.status, text, ra)
-            finally:
-                conn.close()
+            status, text, ra = self._exchange(data, headers)
+            if status != 200:
+                try:
+                    ra = float(ra) if ra is not None else None
+                except ValueError:
+                    ra = None
+                raise _HTTPError(status, text, ra)
         try:
             out = json.loads(text)
         except json.JSONDecodeError as e:
@@ -282,6 +325,10 @@ class ChatClient:
     def close(self) -> None:
         self._calls_pool.shutdown(wait=False, cancel_futures=True)
         self._sub_pool.shutdown(wait=False, cancel_futures=True)
+        with self._lock:
+            conns, self._conns = list(self._conns), set()
+        for conn in conns:
+            conn.close()
 
 
 class _UseSeeds(Exception):
