@@ -152,6 +152,17 @@ def test_server_closing_the_connection_reconnects(announce):
         c.close()
 
 
+def test_server_gone_with_a_kept_connection_raises_unavailable():
+    """The kept connection dies with the server: the client reconnects, is refused, and classifies it as before."""
+    s = ScriptedServer()
+    c = _client(s)
+    assert c.complete(Call(MSG, n=1, seed=0)).error is None
+    s.stop()
+    with pytest.raises(ProposerUnavailable, match="unreachable"):
+        c.complete(Call(MSG, n=1, seed=1))
+    assert s.connections == 1
+
+
 def test_api_key_header(monkeypatch):
     seen = []
     with ScriptedServer() as s:

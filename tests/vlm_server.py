@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import http.server
 import json
+import socket
 import threading
 import time
 
@@ -33,6 +34,7 @@ class ScriptedServer:
         self.close_every, self.announce_close = close_every, announce_close
         self.requests: list[dict] = []
         self.connections = 0
+        self.open_sockets: list[socket.socket] = []
         self.lock = threading.Lock()
         server = self
 
@@ -46,6 +48,7 @@ class ScriptedServer:
                 super().setup()
                 with server.lock:
                     server.connections += 1
+                    server.open_sockets.append(self.connection)
 
             def _send(self, status, obj):
                 data = json.dumps(obj).encode()
@@ -97,8 +100,17 @@ class ScriptedServer:
         self.thread.start()
 
     def stop(self) -> None:
+        """Stops listening and ends every open connection, as a server process that goes away does (its
+        keep-alive handler threads would otherwise go on answering)."""
         self.httpd.shutdown()
         self.httpd.server_close()
+        with self.lock:
+            sockets, self.open_sockets = self.open_sockets, []
+        for sock in sockets:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:  # already closed by its handler
+                pass
 
     def __enter__(self):
         return self
