@@ -15,7 +15,7 @@ episodes), the L1 hint (`assistant.stage_hint("L1", ...)`), the world bearing of
 evaluator computes it) and the instruction token ids (`ttsjax.world.text.encode`).
 Label: the expert waypoint = the reference-path point `lookahead` (8) m of arc length beyond the path point
 nearest to the pose (clipped at the path's end), relative to the pose, in the BODY frame:
-x forward, y LEFT, z up (`world_to_body`).
+x forward, y LEFT, z up (`ttsjax.sim.frames.world_to_body`).
 
 `load_or_build(cfg)` caches the arrays as a .npz under `cache_dir()` ($TTSJAX_CACHE or ~/.cache/ttsjax),
 keyed by the config's hash; nothing is committed.
@@ -38,28 +38,13 @@ import numpy as np
 
 from ttsjax.sim import assistant, collision
 from ttsjax.sim import depth as depth_lib
+from ttsjax.sim.frames import world_to_body
 from ttsjax.world import episodes as episodes_lib
-from ttsjax.world import maps, text
+from ttsjax.world import files, maps, text
 from ttsjax.world.scene import Geoms
 
 TRAIN_SPLIT = "train"
 EVAL_SPLITS = ("ts", "uo", "um", "ci_ts", "ci_uo", "ci_um")
-
-
-# ------------------------------------------------------------------------------------------ frames
-
-def world_to_body(vec, yaw, xp=jnp):
-    """World vector(s) (..., 3) -> body frame (x forward, y left, z up) at heading `yaw` (...)."""
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    x, y, z = vec[..., 0], vec[..., 1], vec[..., 2]
-    return xp.stack([c * x + s * y, -s * x + c * y, z], -1)
-
-
-def body_to_world(vec, yaw, xp=jnp):
-    """Body vector(s) (..., 3) -> world frame."""
-    c, s = xp.cos(yaw), xp.sin(yaw)
-    x, y, z = vec[..., 0], vec[..., 1], vec[..., 2]
-    return xp.stack([c * x - s * y, s * x + c * y, z], -1)
 
 
 def instruction_bearing_world(ep) -> np.ndarray:
@@ -272,9 +257,11 @@ def load_or_build(cfg: DemoConfig = DemoConfig(), log=print) -> dict:
         return data
     data = build_demos(cfg, log=log)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **data)
-    os.replace(tmp, path)
+    def write(tmp):
+        with open(tmp, "wb") as fh:  # a file object: np.savez would append ".npz" to a path without it
+            np.savez(fh, **data)
+
+    files.atomic_write(path, write)
     if log:
         log(f"demos: built {len(data['label'])} samples in {float(data['build_seconds']):.1f} s -> {path}")
     return data
