@@ -324,33 +324,20 @@ def test_checker_finds_imports_against_the_layers(tmp_path):
 
 # ---- the real package ---------------------------------------------------------------------------------------
 # Known findings outside this change, without line numbers; a new finding fails, a fixed one may be dropped here.
-_SWEEP_CLI = "owned by the cli <-> sweep split (another change), which gives these public names"
 KNOWN = {
     "private": {
-        # _SWEEP_CLI
-        "ttsjax/sweep/__init__.py: ._actions (a private attribute defined in another module)",
-        "ttsjax/sweep/__init__.py: ttsjax.cli.app._positive_int",
-        "ttsjax/sweep/__init__.py: ttsjax.cli.app._resolve_splits",
-        "ttsjax/sweep/__init__.py: ttsjax.cli.app._ids_hash",
-        "ttsjax/sweep/__init__.py: ttsjax.cli.app._params_dict",
-        "ttsjax/sweep/__init__.py: ttsjax.cli.app._checkpoint_info",
-        "ttsjax/sweep/__init__.py: ttsjax.evaluation.results._write_json",
-        "ttsjax/sweep/__init__.py: ttsjax.evaluation.results._parts",
-        "ttsjax/sweep/__init__.py: ttsjax.evaluation.results._jsonable",
-        # the map drawing moves to ttsjax.viz under a public name (another change)
-        # unit tests of a module's own private helper (the GL context choice, the atomic parquet write, the
-        # sweep's done-set): testing them directly is the point
+        # unit tests of a module's own private helper (the GL context choice): testing it directly is the point
         "tests/test_render.py: ttsjax.sim.render._context_class",
-        "tests/test_results.py: ttsjax.evaluation.results._write_parquet",
-        "tests/test_sweep.py: ttsjax.sweep._done_ids",
     },
-    # _SWEEP_CLI: ttsjax.sweep imports the command line it is a subcommand of
-    "cycles": {"ttsjax.cli.app -> ttsjax.sweep -> ttsjax.cli.app"},
-    "layers": {"ttsjax.sweep imports ttsjax.cli.app", "ttsjax.sweep imports ttsjax.cli.vlm_args"},
+    "cycles": set(),
+    "layers": set(),
 }
 
 
 def _unlisted(found, known):
+    """New findings; an allowed entry that is no longer found is stale and fails too, so the list only shrinks."""
+    stale = sorted(known - set(found))
+    assert not stale, f"allowed findings no longer found, remove them from KNOWN: {stale}"
     return sorted(set(found) - known)
 
 

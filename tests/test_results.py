@@ -122,7 +122,7 @@ def test_resume_skips_finished_and_drops_uncommitted_decisions(tmp_path):
     del w
     # a batch killed between its decisions part and its episodes part
     orphan = R.decisions_table(decisions_for(RECORDS[20:]))
-    R._write_parquet(tmp_path / "decisions" / "part-00002.parquet", orphan)
+    R.write_parquet(tmp_path / "decisions" / "part-00002.parquet", orphan)
     w = R.RunWriter(tmp_path, {**CONFIG, "notes": "resumed"}, True, bootstrap=200, consolidate_every=0)
     done = w.done_episode_ids()
     assert done == {r.episode_id for r in RECORDS[:20]}
@@ -139,7 +139,7 @@ def test_resume_skips_finished_and_drops_uncommitted_decisions(tmp_path):
     # resuming a finished run, and a crash after consolidation but before the parts were removed
     w = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
     assert w.done_episode_ids() == {r.episode_id for r in RECORDS}
-    R._write_parquet(tmp_path / "episodes" / "part-00009.parquet", R.episodes_table(RECORDS[:5]))
+    R.write_parquet(tmp_path / "episodes" / "part-00009.parquet", R.episodes_table(RECORDS[:5]))
     assert R.read_run(tmp_path)[0].num_rows == len(RECORDS)
 
 

@@ -10,11 +10,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ttsjax.cli.common import CliError
+from ttsjax.cli.common import run_command
 from ttsjax.cli.rescore import add_rescore_parser
 from ttsjax.cli.run import add_run_parser
 from ttsjax.cli.sweep import add_sweep_parser
-from ttsjax.evaluation.options import SettingsError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,8 +37,4 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        return int(args.func(args) or 0)
-    except (CliError, SettingsError) as e:
-        print(f"ttsjax: error: {e}", file=sys.stderr)
-        return 2
+    return run_command(args.func, args)

@@ -5,11 +5,23 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
+
+from ttsjax.evaluation.options import SettingsError
 
 
 class CliError(Exception):
     """A user error: printed without a traceback, exit code 2 (as is the evaluation layer's SettingsError)."""
+
+
+def run_command(func, args) -> int:
+    """Run a parsed command; a user error (CliError, SettingsError) prints `ttsjax: error: ...` and gives 2."""
+    try:
+        return int(func(args) or 0)
+    except (CliError, SettingsError) as e:
+        print(f"ttsjax: error: {e}", file=sys.stderr)
+        return 2
 
 
 def setup_jax():

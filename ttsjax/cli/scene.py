@@ -27,13 +27,13 @@ User errors (unknown split, index out of range, ...) print one line to stderr an
 from __future__ import annotations
 
 import argparse
-import functools
-import os
 import re
 import sys
 
+from ttsjax.cli.common import CliError, run_command, setup_jax
 
-class SceneCliError(Exception):
+
+class SceneCliError(CliError):
     """A user error of a scene command: printed without a traceback, exit code 2."""
 
 
@@ -79,10 +79,6 @@ def resolve_episode(ref: str):
                         f"of split {split!r}")
 
 
-def _setup_jax():
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
-
 # ------------------------------------------------------------------------------------------------ list
 
 def cmd_list(args) -> int:
@@ -100,7 +96,7 @@ def cmd_list(args) -> int:
 
 def cmd_show(args) -> int:
     episode = resolve_episode(args.episode)
-    _setup_jax()
+    setup_jax()
     from ttsjax.viz.topdown import render_episode_figure
 
     render_episode_figure(episode, args.out, args.resolution)
@@ -112,7 +108,7 @@ def cmd_show(args) -> int:
 
 def cmd_export(args) -> int:
     episode = resolve_episode(args.episode)
-    _setup_jax()
+    setup_jax()
     from ttsjax.sim.export import export_episode
 
     export_episode(episode, args.out, args.depth, args.resolution)
@@ -132,17 +128,6 @@ def _resolution(text: str) -> int:
     return v
 
 
-def _guarded(fn):
-    @functools.wraps(fn)
-    def run(args):
-        try:
-            return fn(args)
-        except SceneCliError as e:
-            print(f"ttsjax scene: error: {e}", file=sys.stderr)
-            return 2
-    return run
-
-
 def add_scene_commands(subparsers) -> argparse.ArgumentParser:
     """Register `scene` (with `list`, `show`, `export`) on an argparse subparsers object; each leaf sets
     `func(args) -> exit code` (user errors are printed and give 2)."""
@@ -159,20 +144,20 @@ def add_scene_commands(subparsers) -> argparse.ArgumentParser:
                        description="One line per episode: id, map, target type, reference length (m), "
                                    "difficulty.")
     q.add_argument("split", help="split name, e.g. ts, uo, um, ci_ts")
-    q.set_defaults(func=_guarded(cmd_list))
+    q.set_defaults(func=cmd_list)
     q = sub.add_parser("show", help="PNG: top-down map, start, target, distractors, path, five depth views",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0")
     q.add_argument("--out", required=True, help="PNG file to write")
     q.add_argument("--resolution", type=_resolution, default=64, help="depth view size (square)")
-    q.set_defaults(func=_guarded(cmd_show))
+    q.set_defaults(func=cmd_show)
     q = sub.add_parser("export", help="the episode's MJCF and its start-pose depth (npz)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0")
     q.add_argument("--out", required=True, help="MJCF (.xml) file to write")
     q.add_argument("--depth", default=None, help="npz file for the five depth views and their cameras")
     q.add_argument("--resolution", type=_resolution, default=32, help="depth view size (square)")
-    q.set_defaults(func=_guarded(cmd_export))
+    q.set_defaults(func=cmd_export)
     return p
 
 
@@ -182,7 +167,7 @@ def main(argv=None) -> int:
     add_scene_commands(parser.add_subparsers(dest="command"))
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(["scene"] + argv)
-    return int(args.func(args) or 0)
+    return run_command(args.func, args)
 
 
 if __name__ == "__main__":

@@ -39,11 +39,11 @@ class ConfigMismatchError(ValueError):
 
 # ---- atomic writes (`ttsjax.world.files.atomic_write`, also used by `ttsjax.sweep` as `results.atomic_write`)
 
-def _write_json(path: Path, obj) -> None:
+def write_json(path: Path, obj) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n"))
 
 
-def _write_parquet(path: Path, table: pa.Table) -> None:
+def write_parquet(path: Path, table: pa.Table) -> None:
     atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
 
@@ -208,7 +208,7 @@ def decisions_from_arrays(episode_ids, active, position, candidates, scores, cho
 
 # ---- config comparison ---------------------------------------------------------------------------------
 
-def _jsonable(obj):
+def jsonable(obj):
     """Config → plain JSON types (tuples → lists, NumPy → Python), for storing and comparing."""
     return json.loads(json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
@@ -224,14 +224,14 @@ def _flatten(obj, prefix=""):
 
 def config_differences(stored: Mapping, new: Mapping, ignore: Iterable[str] = DEFAULT_IGNORED_CONFIG_KEYS):
     """Dotted keys whose values differ (or exist on one side only), ignoring `ignore` and their children."""
-    a, b = _flatten(_jsonable(dict(stored))), _flatten(_jsonable(dict(new)))
+    a, b = _flatten(jsonable(dict(stored))), _flatten(jsonable(dict(new)))
     ignored = lambda key: any(key == i or key.startswith(i + ".") for i in ignore)  # noqa: E731
     return sorted(k for k in set(a) | set(b) if not ignored(k) and a.get(k, object()) != b.get(k, object()))
 
 
 # ---- the writer ----------------------------------------------------------------------------------------
 
-def _parts(folder: Path) -> list[Path]:
+def part_files(folder: Path) -> list[Path]:
     return sorted(folder.glob("part-*.parquet")) if folder.is_dir() else []
 
 
@@ -252,7 +252,7 @@ def _load(out_dir: Path) -> tuple[pa.Table | None, pa.Table | None]:
     eps = _read_tables([out_dir / "episodes.parquet"])
     dec = _read_tables([out_dir / "decisions.parquet"])
     done = set(eps.column("episode_id").to_pylist()) if eps is not None else set()
-    ep_parts = _parts(out_dir / "episodes")
+    ep_parts = part_files(out_dir / "episodes")
     committed = [out_dir / "decisions" / p.name for p in ep_parts]
     new_eps = _filter_ids(_read_tables(ep_parts), done, keep=False)
     new_dec = _filter_ids(_read_tables(committed), done, keep=False)
@@ -291,11 +291,11 @@ class RunWriter:
                  metric_names: Sequence[str] = M.DEFAULT_METRICS, by: Sequence[str] = ("split", "difficulty"),
                  bootstrap: int = 1000, seed: int = 0):
         self.out_dir = Path(out_dir)
-        self.config = _jsonable(dict(config))
+        self.config = jsonable(dict(config))
         self.consolidate_every = consolidate_every
         self._metric_args = dict(names=tuple(metric_names), by=tuple(by), bootstrap=bootstrap, seed=seed)
         cfg_path = self.out_dir / "config.json"
-        existing = cfg_path.exists() or (self.out_dir / "episodes.parquet").exists() or _parts(
+        existing = cfg_path.exists() or (self.out_dir / "episodes.parquet").exists() or part_files(
             self.out_dir / "episodes")
         if existing and resume and cfg_path.exists():
             diff = config_differences(json.loads(cfg_path.read_text()), self.config, ignore_keys)
@@ -305,7 +305,7 @@ class RunWriter:
         elif existing and not resume:
             if not overwrite:
                 raise FileExistsError(f"{self.out_dir} holds a run; pass resume=True or overwrite=True")
-            for p in [*_parts(self.out_dir / "episodes"), *_parts(self.out_dir / "decisions")]:
+            for p in [*part_files(self.out_dir / "episodes"), *part_files(self.out_dir / "decisions")]:
                 p.unlink()
             for name in ("episodes.parquet", "decisions.parquet", "metrics.json"):
                 (self.out_dir / name).unlink(missing_ok=True)
@@ -313,19 +313,19 @@ class RunWriter:
             (self.out_dir / sub).mkdir(parents=True, exist_ok=True)
         for tmp in self.out_dir.rglob(TMP_PATTERN):  # leftovers of a killed writer
             tmp.unlink(missing_ok=True)
-        ep_names = {p.name for p in _parts(self.out_dir / "episodes")}
-        for p in _parts(self.out_dir / "decisions"):  # decisions of a batch that never committed
+        ep_names = {p.name for p in part_files(self.out_dir / "episodes")}
+        for p in part_files(self.out_dir / "decisions"):  # decisions of a batch that never committed
             if p.name not in ep_names:
                 p.unlink()
-        _write_json(cfg_path, self.config)
+        write_json(cfg_path, self.config)
         self._done = self._read_done_ids()
-        parts = _parts(self.out_dir / "episodes")
+        parts = part_files(self.out_dir / "episodes")
         self._next_part = int(parts[-1].stem.split("-")[1]) + 1 if parts else 0
         self._appends = 0
 
     def _read_done_ids(self) -> set[str]:
         ids: set[str] = set()
-        for p in [self.out_dir / "episodes.parquet", *_parts(self.out_dir / "episodes")]:
+        for p in [self.out_dir / "episodes.parquet", *part_files(self.out_dir / "episodes")]:
             if p.exists():
                 ids.update(pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist())
         return ids
@@ -345,8 +345,8 @@ class RunWriter:
             raise ValueError(f"episodes already written: {dup[:5]}")
         dec = decisions if isinstance(decisions, pa.Table) else decisions_table(list(decisions))
         name = f"part-{self._next_part:05d}.parquet"
-        _write_parquet(self.out_dir / "decisions" / name, dec)
-        _write_parquet(self.out_dir / "episodes" / name, episodes_table(records, extra))
+        write_parquet(self.out_dir / "decisions" / name, dec)
+        write_parquet(self.out_dir / "episodes" / name, episodes_table(records, extra))
         self._next_part += 1
         self._done.update(ids)
         self._appends += 1
@@ -358,13 +358,13 @@ class RunWriter:
         eps, dec = _load(self.out_dir)
         if eps is None:
             return {}
-        _write_parquet(self.out_dir / "decisions.parquet", dec if dec is not None else decisions_table([]))
-        _write_parquet(self.out_dir / "episodes.parquet", eps)
-        for p in _parts(self.out_dir / "episodes"):  # consolidated first, so a crash here loses nothing
+        write_parquet(self.out_dir / "decisions.parquet", dec if dec is not None else decisions_table([]))
+        write_parquet(self.out_dir / "episodes.parquet", eps)
+        for p in part_files(self.out_dir / "episodes"):  # consolidated first, so a crash here loses nothing
             p.unlink()
             (self.out_dir / "decisions" / p.name).unlink(missing_ok=True)
         result = M.compute_metrics(records_from_table(eps), **self._metric_args)
-        _write_json(self.out_dir / "metrics.json", result)
+        write_json(self.out_dir / "metrics.json", result)
         return result
 
     def finalize(self) -> dict:

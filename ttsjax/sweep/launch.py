@@ -41,20 +41,16 @@ class SweepProgress:
         self.bar.close()
 
 
-def _jsonable(obj):
-    return json.loads(json.dumps(obj, default=str))
-
-
 def _write_sweep_json(sweep: Sweep, sessions: list, complete: bool, argv) -> None:
     from ttsjax.evaluation import results as R
 
     doc = {"name": sweep.name, "grid_file": sweep.grid_file, "grid_format": sweep.format, "grid_text": sweep.text,
-           "grid": _jsonable(sweep.raw), "command": argv, "varied_keys": sweep.varied_keys,
+           "grid": R.jsonable(sweep.raw), "command": argv, "varied_keys": sweep.varied_keys,
            "configurations": [{"index": c.index, "name": c.name, "origin": c.origin, "group": c.group,
                                "varied": c.varied, "settings": c.settings, "splits": c.splits,
                                "episodes": len(c.episodes)} for c in sweep.configs],
            "groups": [g.describe() for g in sweep.groups], "sessions": sessions, "complete": complete}
-    R._write_json(sweep.out / "sweep.json", _jsonable(doc))
+    R.write_json(sweep.out / "sweep.json", R.jsonable(doc))
 
 
 def _apply_renames(sweep: Sweep) -> None:

@@ -38,7 +38,7 @@ def done_ids(folder: Path) -> set[str]:
     from ttsjax.evaluation import results as R
 
     ids: set[str] = set()
-    for p in [folder / "episodes.parquet", *R._parts(folder / "episodes")]:
+    for p in [folder / "episodes.parquet", *R.part_files(folder / "episodes")]:
         if p.exists():
             ids.update(pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist())
     return ids
@@ -63,7 +63,7 @@ def plan(sweep: Sweep, out=None, overwrite: bool = False) -> Sweep:
             raise SweepMismatchError(f"{sweep.out} holds a `ttsjax run` results folder, not a sweep; "
                                      "choose another --out")
         problems = []
-        ident = lambda settings: json.dumps(R._jsonable(settings), sort_keys=True)  # noqa: E731
+        ident = lambda settings: json.dumps(R.jsonable(settings), sort_keys=True)  # noqa: E731
         by_settings = {ident(c.settings): c for c in sweep.configs}
         # an existing configuration is found by its settings: one whose name changed (values inserted in a
         # list, a new varied key) keeps its results under the new name; one the grid lost is refused

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ttsjax.sim.export import FOVY_DEG, MAX_DEPTH, episode_geoms, start_depth
+from ttsjax.world import scene as sc
 
 TARGET_RGBA = (0.85, 0.0, 0.0, 1.0)
 DISTRACTOR_RGBA = (1.0, 0.55, 0.0, 1.0)
@@ -46,22 +47,22 @@ def footprint_patches(geoms):
     ring = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
     for i in range(len(geoms)):
         t, p, r, s = int(geoms.type[i]), geoms.pos[i], mats[i], geoms.size[i]
-        if t == 6:
+        if t == sc.BOX:
             corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * s
             w = p + corners @ r.T
             patches.append(Polygon(convex_hull(w[:, :2]), closed=True))
             tops.append(w[:, 2].max())
-        elif t == 2:
+        elif t == sc.SPHERE:
             patches.append(Circle(p[:2], s[0]))
             tops.append(p[2] + s[0])
-        else:  # cylinder (5) or capsule (3): axis = local z, half-length s[1]
+        else:  # cylinder or capsule: axis = local z, half-length s[1]
             axis = r[:, 2]
             lateral = math.hypot(axis[0], axis[1])
-            tops.append(p[2] + abs(axis[2]) * s[1] + (s[0] if t == 3 else s[0] * lateral))
+            tops.append(p[2] + abs(axis[2]) * s[1] + (s[0] if t == sc.CAPSULE else s[0] * lateral))
             if lateral < 1e-3:
                 patches.append(Circle(p[:2], s[0]))
             else:
-                if t == 3:  # stadium: discs of radius r about both projected ends
+                if t == sc.CAPSULE:  # stadium: discs of radius r about both projected ends
                     ends = [p + sg * s[1] * axis for sg in (-1, 1)]
                     pts = np.concatenate([e[:2] + s[0] * ring[:, :2] for e in ends])
                 else:
@@ -75,7 +76,6 @@ def draw_map(ax, geoms, episode, extent, title, close_up: bool):
     from matplotlib.collections import PatchCollection
 
     from ttsjax.world import objects
-    from ttsjax.world import scene as sc
 
     patches, tops = footprint_patches(geoms)
     order = np.argsort(tops, kind="stable")  # taller geoms drawn last (on top)
@@ -134,7 +134,6 @@ def render_episode_figure(episode, out, resolution: int = 64):
 
     from ttsjax.sim import depth
     from ttsjax.world import maps
-    from ttsjax.world import scene as sc
 
     scene = maps.load_map(episode.scene)
     geoms = episode_geoms(episode, scene)
