@@ -364,3 +364,17 @@ def test_every_package_is_in_a_layer():
     layers = {p for layer in read_layers(ROOT / "pyproject.toml") for p in layer}
     packages = {f"{PACKAGE}.{p.name}" for p in (ROOT / PACKAGE).iterdir() if (p / "__init__.py").exists()}
     assert packages == layers
+
+
+def test_old_public_module_names_still_resolve():
+    """`from ttsjax import scoring` (the scorer as a library) and the other names public before the layers."""
+    import importlib
+
+    import ttsjax
+    from ttsjax import scoring
+
+    assert scoring is importlib.import_module("ttsjax.policy.scoring")
+    for name, target in ttsjax.MOVED_MODULES.items():
+        assert getattr(ttsjax, name) is importlib.import_module(target), name
+    with pytest.raises(AttributeError):
+        ttsjax.no_such_module  # noqa: B018

@@ -19,7 +19,7 @@ import importlib
 
 __version__ = "0.1.0"
 
-_MOVED = {
+MOVED_MODULES = {
     "scoring": "ttsjax.policy.scoring", "pipeline": "ttsjax.policy.pipeline", "proposers": "ttsjax.policy.proposers",
     "evaluate": "ttsjax.evaluation.loop", "metrics": "ttsjax.evaluation.metrics",
     "results": "ttsjax.evaluation.results", "episodes": "ttsjax.world.episodes", "maps": "ttsjax.world.maps",
@@ -29,6 +29,6 @@ _MOVED = {
 
 
 def __getattr__(name: str):
-    if name in _MOVED:
-        return importlib.import_module(_MOVED[name])
+    if name in MOVED_MODULES:
+        return importlib.import_module(MOVED_MODULES[name])
     raise AttributeError(f"module 'ttsjax' has no attribute {name!r}")
