@@ -1,13 +1,60 @@
-"""Test configuration: CPU only, a persistent compilation cache so re-runs skip XLA compiles."""
+"""Test configuration: CPU only; one persistent compilation cache per test session in a temporary folder,
+shared with CLI subprocesses through TTSJAX_JAX_CACHE (and the learned policy's demo cache through TTSJAX_CACHE),
+so the suite leaves nothing in ~, the repo or results/; the session fails if it wrote to the repo anyway.
+
+Set TTSJAX_TEST_JAX_CACHE to a folder to keep the compile cache between sessions (faster re-runs)."""
 
 import os
+import shutil
+import subprocess
+import tempfile
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 
-_cache = Path(os.environ.get("TTSJAX_JAX_CACHE", Path(__file__).resolve().parents[1] / ".jax_cache"))
+ROOT = Path(__file__).resolve().parents[1]
+# Chosen when conftest is imported, before any test module compiles anything (tmp_path_factory is not
+# available that early); removed at the end of the session.
+_tmp = Path(tempfile.mkdtemp(prefix="ttsjax-tests-"))
+_kept = os.environ.get("TTSJAX_TEST_JAX_CACHE")
+_cache = Path(_kept) if _kept else _tmp / "jax"
+os.environ["TTSJAX_JAX_CACHE"] = str(_cache)          # cli.common.setup_jax, in-process and in subprocesses
+os.environ["TTSJAX_CACHE"] = str(_tmp / "ttsjax")     # ttsjax.policy.learned.demos.cache_dir
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+try:  # hypothesis keeps its example database in ./.hypothesis by default
+    from hypothesis import settings
+
+    settings.register_profile("ttsjax-tests", database=None)
+    settings.load_profile("ttsjax-tests")
+except ImportError:
+    pass
+
+# pytest's own cache and bytecode are not the suite's doing (and are git-ignored)
+_OWN = (".pytest_cache", "__pycache__")
+
+
+def repo_changes() -> set[str]:
+    """Paths git reports as changed, untracked or ignored in the checkout (a snapshot to diff)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--ignored", "--untracked-files=all"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return set()
+    return {line[3:] for line in out.splitlines() if not any(p in line for p in _OWN)}
+
+
+_before = repo_changes()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if not _kept:
+        shutil.rmtree(_tmp, ignore_errors=True)
+    new = sorted(repo_changes() - _before)
+    if new:
+        print(f"\nthe test session wrote into the repository: {new}")
+        session.exitstatus = 1
