@@ -183,3 +183,37 @@ def test_noisy_goal_noise_model():
     est = np.asarray(scoring.noisy_goal(key, target, np.zeros(3), sigma_abs=2.0, sigma_rel=0.1))
     np.testing.assert_allclose(est.std(0), 12.0, rtol=0.05)
     np.testing.assert_allclose(est.mean(0), [100, 0, 0], atol=0.5)
+
+
+def _central_difference(f, x, h):
+    """(n,) d f / d x_i by central differences of the scalar f at the flat float64 array x."""
+    out = np.zeros(x.size)
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = h
+        out[i] = (float(f(x + e)) - float(f(x - e))) / (2 * h)
+    return out
+
+
+def test_gradients_match_finite_differences():
+    """The total score's gradient with respect to the candidates (alignment and progress move, the paper's
+    clearance does not), the weights and alpha, against central differences (float32: h and tolerances
+    chosen so the rounding error, ~1e-7 / h, stays well below them)."""
+    rng = np.random.default_rng(4)
+    cands = rng.normal(size=(3, 3)) * 6.0
+    pos, goal = np.array([0.5, -0.3, 0.2]), np.array([20.0, 10.0, 3.0])
+    depth = rng.uniform(2.0, 30.0, size=(5, 8, 8))
+    w0, a0 = np.array([0.5, 0.3, 0.2]), 10.0
+
+    def total(c, w, a):
+        return jnp.sum(scoring.score(c.reshape(3, 3), pos, goal, depth, weights=w, alpha=a).total)
+
+    g_c, g_w, g_a = jax.grad(total, argnums=(0, 1, 2))(jnp.asarray(cands.ravel(), jnp.float32),
+                                                     jnp.asarray(w0, jnp.float32), jnp.float32(a0))
+    np.testing.assert_allclose(g_c, _central_difference(lambda c: total(c, w0, a0), cands.ravel(), 1e-2),
+                               rtol=2e-2, atol=2e-4)
+    np.testing.assert_allclose(g_w, _central_difference(lambda w: total(cands.ravel(), w, a0), w0, 1e-2),
+                               rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(g_a, _central_difference(lambda a: total(cands.ravel(), w0, a[0]), np.array([a0]),
+                                                        1e-2), rtol=1e-2, atol=1e-5)
+    assert np.all(np.abs(np.asarray(g_c)) > 1e-4)       # every coordinate really moves the score
