@@ -130,6 +130,13 @@ def test_no_progress_fires_when_the_distance_is_not_below_the_one_a_window_ago(w
     assert int(s.termination) == T_NO_PROGRESS and int(s.step) == WINDOW and not bool(s.active)
 
 
+def test_hovering_in_place_is_no_progress(world):
+    s = start(world)
+    for _ in range(WINDOW):
+        s, _, _ = fly(world, s, FAR, yaw=np.pi)              # the distance stays exactly the same
+    assert int(s.termination) == T_NO_PROGRESS and int(s.step) == WINDOW
+
+
 def test_progress_within_the_window_keeps_flying_until_the_step_limit(world):
     s = start(world)
     xs = [-95.0, -90.0, -92.0, -85.0, -80.0]      # decision 3 backs off 2 m but is still closer than decision 0
