@@ -5,6 +5,7 @@ false_stop_prob."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from ttsjax.evaluation import loop as EV
@@ -16,8 +17,12 @@ BASE = dict(proposer="surrogate", p_max=3, s_max=1, engine="rigid", resolution=8
 
 def run(eps, params=None, **cfg):
     ev = EV.Evaluator(EV.EvalConfig(**{**BASE, **cfg}))
-    recs, table = ev.run_batch(eps, params(ev) if params else ev.default_params())
-    return ev, recs, table
+    recs, tables = [], []
+    for r, t in ev.run(eps, params(ev) if params else ev.default_params()):   # continuous batching, in order
+        recs += r
+        tables.append(t)
+    order = {e.episode_id: i for i, e in enumerate(eps)}
+    return ev, sorted(recs, key=lambda r: order[r.episode_id]), pa.concat_tables(tables)
 
 
 @pytest.fixture(scope="module")
