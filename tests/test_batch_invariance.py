@@ -17,7 +17,8 @@ from ttsjax.world import episodes
 
 CONFIG = EV.EvalConfig(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12,
                        decision_time=3.0)
-# docs/results.md: positions (and so NE) may move by float rounding; measured <= 2e-4 m here, bound with margin
+# docs/results.md: positions (and so NE) move by float rounding (measured <= 1.6e-5 m); unchosen candidates
+# can move more (0.70 m measured at batch 16: a rounding flip in a clearance shortening), so they are not bounded
 POSITION_BOUND_M = 1e-3
 
 
@@ -67,7 +68,7 @@ def test_discrete_outcomes_do_not_depend_on_the_batch_size(eps):
     runs = {b: outcome(EV.Evaluator(EV.EvalConfig(**{**CONFIG.__dict__, "batch_size": b})), eps) for b in (1, 3)}
     bad, path, ne, cand = differences(runs[1], runs[3])
     assert bad == []
-    assert path <= POSITION_BOUND_M and ne <= POSITION_BOUND_M and cand <= POSITION_BOUND_M
+    assert path <= POSITION_BOUND_M and ne <= POSITION_BOUND_M
 
 
 def test_discrete_outcomes_do_not_depend_on_resuming(eps, tmp_path):
@@ -85,7 +86,7 @@ def test_discrete_outcomes_do_not_depend_on_resuming(eps, tmp_path):
     resumed = summarise(R.records_from_table(table), dec)
     bad, path, ne, cand = differences(full, resumed)
     assert bad == []
-    assert path <= POSITION_BOUND_M and ne <= POSITION_BOUND_M and cand <= POSITION_BOUND_M
+    assert path <= POSITION_BOUND_M and ne <= POSITION_BOUND_M
 
 
 def measure(sizes=(1, 4, 16, 64), splits=("ci_ts", "ci_uo"), resume_batch=4):

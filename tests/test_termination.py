@@ -219,6 +219,13 @@ def test_metric_kernels_and_stored_columns_match_the_hand_values():
     assert metrics["decisions"] == pytest.approx((3 + 2 + 3 + 2 + 2) / 5)
 
 
+def test_a_success_is_an_oracle_success_even_with_no_waypoint_near():
+    rec = _record("s", [[0, 0, 0], [85, 0, 0]], 0, termination="success_stop")
+    rec = M.EpisodeRecord(**{**rec.__dict__, "waypoints": np.array([[60.0, 0.0, 0.0]])})   # commanded 40 m off
+    pe = M.per_episode([rec], ("SR", "OSR"))
+    assert pe["SR"][0][0] == 1.0 and pe["OSR"][0][0] == 1.0
+
+
 def test_a_collision_after_a_near_stop_is_not_a_success():
     rec = _record("c", [[0, 0, 0], [85, 0, 0]], 0, collision=True, termination="collision")
     assert M.per_episode([rec], ("SR",))["SR"][0][0] == 0.0
