@@ -40,7 +40,7 @@ def test_round_trip_and_columns(tmp_path):
         "config.json", "decisions", "decisions.parquet", "episodes", "episodes.parquet", "metrics.json"]
     assert not list((tmp_path / "episodes").iterdir()) and not list((tmp_path / "decisions").iterdir())
     eps, dec, metrics = R.read_run(tmp_path)
-    assert json.loads((tmp_path / "config.json").read_text()) == CONFIG
+    assert json.loads((tmp_path / "config.json").read_text()) == {**CONFIG, "format": R.RUN_FORMAT}
     for col in ("episode_id", "split", "difficulty", "success", "oracle_success", "collision", "termination",
                 "ne", "spl", "tokens", "decisions", "target", "path", "waypoints", "reference_path",
                 "stop_index", "stop_position", "reference_length"):

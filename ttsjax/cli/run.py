@@ -55,6 +55,12 @@ def cmd_run(args) -> int:
         raise CliError(problems[0])
 
     out = Path(args.out or Path("results") / "runs" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    from ttsjax.evaluation.results import ConfigMismatchError, RunFolderError, check_target
+
+    try:  # the folder before anything writes into it (a host proposer's record goes there too)
+        check_target(out, args.resume, args.overwrite)
+    except FileExistsError as e:
+        raise CliError(str(e)) from None
     host = None
     if args.vlm:
         from ttsjax.policy.vlm.factory import host_proposer
@@ -75,13 +81,11 @@ def cmd_run(args) -> int:
               f"{args.max_decisions}): ~{typical['requests']:,.0f} requests, ~{typical['tokens']:,.0f} tokens "
               f"(at most {worst['requests']:,.0f} requests, {worst['tokens']:,.0f} tokens)", file=sys.stderr)
     progress = Progress(len(eps), not args.quiet)
-    from ttsjax.evaluation.results import ConfigMismatchError
-
     try:
         records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
                                                resume=args.resume, overwrite=args.overwrite, seed=args.seed,
                                                progress=progress, evaluator=ev)
-    except (ConfigMismatchError, FileExistsError) as e:
+    except (ConfigMismatchError, FileExistsError, RunFolderError) as e:
         progress.close()
         raise CliError(str(e)) from None
     except KeyboardInterrupt:

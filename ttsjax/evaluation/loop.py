@@ -274,17 +274,21 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
         if progress:  # episodes finished so far, those of an earlier (resumed) run included
             progress(len(episodes) - len(todo) + finished, d, active)
 
-    for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
-        all_records += records
+    try:
+        for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
+            all_records += records
+            if writer is not None:
+                writer.append(records, table)
+            if progress:
+                progress(len(episodes) - len(todo) + len(all_records), None, None)
+        wall = time.perf_counter() - t0
         if writer is not None:
-            writer.append(records, table)
-        if progress:
-            progress(len(episodes) - len(todo) + len(all_records), None, None)
-    wall = time.perf_counter() - t0
+            metrics = writer.finalize()
+        else:
+            metrics = M.compute_metrics(all_records) if all_records else {}
+    finally:
+        if writer is not None:  # interrupted: unlock the folder, keep its committed parts for --resume
+            writer.close()
     all_records.sort(key=lambda r: index[r.episode_id])
-    if writer is not None:
-        metrics = writer.finalize()
-    else:
-        metrics = M.compute_metrics(all_records) if all_records else {}
     return all_records, metrics, {"wall_s": wall, "first_decision_s": first_decision_s or 0.0,
                                   "episodes": len(todo)}

@@ -1,17 +1,24 @@
 """The results folder of one run: config.json, episodes/decisions parquet, metrics.json (docs/results.md).
 
 Layout of `out_dir`:
-  config.json                     the resolved run config (compared on resume)
+  config.json                     the resolved run config (compared on resume), with "format": "ttsjax.run/1"
   episodes.parquet                one row per finished episode (consolidated)
-  decisions.parquet               one row per decision (consolidated)
-  metrics.json                    compute_metrics over episodes.parquet
+  decisions.parquet               one row per decision of those episodes (consolidated)
+  metrics.json                    compute_metrics over the committed episodes
   episodes/part-NNNNN.parquet     staged batches not yet consolidated (empty after a clean finish)
   decisions/part-NNNNN.parquet    the same batches' decisions
+  .ttsjax.lock                    flock-ed by the folder's one writer while it is open (`run_folder`)
 
-Every file is written to a temporary name in the same folder and moved into place with `os.replace`
-(`ttsjax.world.files`), so a reader (or a crash) never sees a half-written file. A batch is committed by its
-episodes part, written after its decisions part: an episode is done iff its id is in episodes.parquet or in an
-episodes part.
+The commit protocol. Every file is written whole under a temporary name and moved into place
+(`ttsjax.world.files.atomic_write`), so each file is either its old or its new version. Then:
+  1. a batch is committed when its episodes part exists (its decisions part is written before it);
+  2. per table, an episode's rows are those of the consolidated file if that file holds the episode's id,
+     else those of its committed part: a reader takes a part's rows only for ids its table's consolidated
+     file lacks (and decisions only of the episodes it returns);
+  3. consolidation writes each consolidated file from what rule 2 reads, and only then deletes parts.
+Invariant: between any two file operations, every committed episode has its one row and its decision rows
+exactly once, whichever consolidated file was written last. A kill -9 anywhere loses at most the batch being
+written; the next writer (resume) removes temporaries and the decisions parts of uncommitted batches.
 """
 
 from __future__ import annotations
@@ -23,9 +30,25 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation.run_folder import (  # noqa: F401 - part of this module's surface
+    LOCK_NAME,
+    RUN_FORMAT,
+    RunFolderError,
+    check_run_folder,
+    check_target,
+    check_writable,
+    file_op,
+    has_committed,
+    holds_run,
+    lock_folder,
+    make_folder,
+    part_files,
+    remove_created,
+)
 from ttsjax.world.files import TMP_PATTERN, atomic_write
 
 XYZ = pa.list_(pa.float64(), 3)
@@ -229,10 +252,16 @@ def config_differences(stored: Mapping, new: Mapping, ignore: Iterable[str] = DE
     return sorted(k for k in set(a) | set(b) if not ignored(k) and a.get(k, object()) != b.get(k, object()))
 
 
-# ---- the writer ----------------------------------------------------------------------------------------
+# ---- reading: the protocol's rule 2 -----------------------------------------------------------------------
 
-def part_files(folder: Path) -> list[Path]:
-    return sorted(folder.glob("part-*.parquet")) if folder.is_dir() else []
+def committed_ids(out_dir) -> set[str]:
+    """Ids of the episodes committed in `out_dir`: those in episodes.parquet or in an episodes part."""
+    out_dir = Path(out_dir)
+    ids: set[str] = set()
+    for p in [out_dir / "episodes.parquet", *part_files(out_dir / "episodes")]:
+        if p.exists():
+            ids.update(pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist())
+    return ids
 
 
 def _read_tables(paths: Sequence[Path]) -> pa.Table | None:
@@ -240,25 +269,33 @@ def _read_tables(paths: Sequence[Path]) -> pa.Table | None:
     return pa.concat_tables(tables, promote_options="default") if tables else None
 
 
-def _filter_ids(table: pa.Table | None, ids: set[str], keep: bool) -> pa.Table | None:
-    if table is None or not ids:
-        return table
-    mask = np.isin(np.asarray(table.column("episode_id").to_pylist(), object), list(ids))
-    return table.filter(pa.array(mask if keep else ~mask))
+def _ids(table: pa.Table | None) -> set[str]:
+    return set(table.column("episode_id").to_pylist()) if table is not None else set()
+
+
+def _rows(table: pa.Table | None, ids: set[str], keep: bool) -> pa.Table | None:
+    """The rows of `table` whose episode_id is in `ids` (keep) or is not (not keep)."""
+    if table is None:
+        return None
+    mask = pc.is_in(table.column("episode_id"), value_set=pa.array(sorted(ids), pa.string()))
+    return table.filter(mask if keep else pc.invert(mask))
+
+
+def _merge(a: pa.Table | None, b: pa.Table | None) -> pa.Table | None:
+    return b if a is None else a if b is None else pa.concat_tables([a, b], promote_options="default")
 
 
 def _load(out_dir: Path) -> tuple[pa.Table | None, pa.Table | None]:
-    """Consolidated files plus staged parts; parts already consolidated (crash mid-consolidation) dropped."""
+    """(episodes, decisions) committed in `out_dir`. Per table: the consolidated file, plus the rows of the
+    committed parts whose episodes it does not hold; decisions only of the episodes returned."""
+    ep_parts = part_files(out_dir / "episodes")  # listed before the consolidated files are read: a part that
+    # a concurrent consolidation merges is then in the file read (its rows dropped) or gone (read_run retries)
     eps = _read_tables([out_dir / "episodes.parquet"])
     dec = _read_tables([out_dir / "decisions.parquet"])
-    done = set(eps.column("episode_id").to_pylist()) if eps is not None else set()
-    ep_parts = part_files(out_dir / "episodes")
-    committed = [out_dir / "decisions" / p.name for p in ep_parts]
-    new_eps = _filter_ids(_read_tables(ep_parts), done, keep=False)
-    new_dec = _filter_ids(_read_tables(committed), done, keep=False)
-    merge = lambda a, b: b if a is None else a if b is None else pa.concat_tables(  # noqa: E731
-        [a, b], promote_options="default")
-    return merge(eps, new_eps), merge(dec, new_dec)
+    eps = _merge(eps, _rows(_read_tables(ep_parts), _ids(eps), keep=False))
+    dec = _merge(dec, _rows(_read_tables([out_dir / "decisions" / p.name for p in ep_parts]), _ids(dec),
+                            keep=False))
+    return eps, (_rows(dec, _ids(eps), keep=True) if eps is not None else None)
 
 
 def read_run(out_dir) -> tuple[pa.Table | None, pa.Table | None, dict | None]:
@@ -276,14 +313,20 @@ def read_run(out_dir) -> tuple[pa.Table | None, pa.Table | None, dict | None]:
     return eps, dec, (json.loads(mpath.read_text()) if mpath.exists() else None)
 
 
-class RunWriter:
-    """Writes one run's results folder; resumable.
+# ---- the writer ----------------------------------------------------------------------------------------
 
-    config: JSON-serialisable dict with everything needed to rerun; stored as config.json.
+class RunWriter:
+    """Writes one run's results folder; resumable; one writer per folder.
+
+    config: JSON-serialisable dict with everything needed to rerun; stored as config.json (plus "format").
     resume: continue an existing folder (refused with ConfigMismatchError naming the keys if the stored
-      config differs outside `ignore_keys`); without it an existing run is refused unless overwrite=True.
+      config differs outside `ignore_keys`); without it a folder holding committed episodes is refused
+      (FileExistsError) unless overwrite=True. A run folder with no committed episode (a failed start) is
+      started afresh either way.
     consolidate_every: merge staged parts into episodes.parquet / decisions.parquet and rewrite
       metrics.json after this many appends (0: only in finalize()).
+    The folder is checked (`check_run_folder`) before anything is written, and locked while the writer is
+    open: a second writer, in any process, is refused with RunFolderError. finalize() or close() unlock it.
     """
 
     def __init__(self, out_dir, config: dict, resume: bool = False, *, overwrite: bool = False,
@@ -294,41 +337,49 @@ class RunWriter:
         self.config = jsonable(dict(config))
         self.consolidate_every = consolidate_every
         self._metric_args = dict(names=tuple(metric_names), by=tuple(by), bootstrap=bootstrap, seed=seed)
+        self._lock = None
+        check_target(self.out_dir, resume, overwrite)  # before anything is written; again under the lock
+        created = make_folder(self.out_dir)
+        try:
+            self._lock = lock_folder(self.out_dir)
+            self._open(resume, overwrite, ignore_keys)
+        except BaseException:
+            self.close()
+            remove_created(created)
+            raise
+
+    def _open(self, resume: bool, overwrite: bool, ignore_keys: Iterable[str]) -> None:
+        """Under the lock: the resume / overwrite checks, then the leftovers of a killed writer, config.json."""
+        has_results = check_target(self.out_dir, resume, overwrite)
         cfg_path = self.out_dir / "config.json"
-        existing = cfg_path.exists() or (self.out_dir / "episodes.parquet").exists() or part_files(
-            self.out_dir / "episodes")
-        if existing and resume and cfg_path.exists():
-            diff = config_differences(json.loads(cfg_path.read_text()), self.config, ignore_keys)
+        if has_results and resume:
+            stored = json.loads(cfg_path.read_text())
+            stored.pop("format", None)
+            diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(
                     f"refusing to resume {self.out_dir}: the stored config.json differs in {', '.join(diff)}")
-        elif existing and not resume:
-            if not overwrite:
-                raise FileExistsError(f"{self.out_dir} holds a run; pass resume=True or overwrite=True")
+        elif has_results:  # overwrite
             for p in [*part_files(self.out_dir / "episodes"), *part_files(self.out_dir / "decisions")]:
                 p.unlink()
             for name in ("episodes.parquet", "decisions.parquet", "metrics.json"):
                 (self.out_dir / name).unlink(missing_ok=True)
-        for sub in ("episodes", "decisions"):
-            (self.out_dir / sub).mkdir(parents=True, exist_ok=True)
-        for tmp in self.out_dir.rglob(TMP_PATTERN):  # leftovers of a killed writer
+        for tmp in self.out_dir.rglob(TMP_PATTERN):  # leftovers of a killed writer (none is running: the lock)
             tmp.unlink(missing_ok=True)
+        for sub in ("episodes", "decisions"):
+            (self.out_dir / sub).mkdir(exist_ok=True)
         ep_names = {p.name for p in part_files(self.out_dir / "episodes")}
         for p in part_files(self.out_dir / "decisions"):  # decisions of a batch that never committed
             if p.name not in ep_names:
+                file_op("unlink-orphan")
                 p.unlink()
-        write_json(cfg_path, self.config)
-        self._done = self._read_done_ids()
-        parts = part_files(self.out_dir / "episodes")
-        self._next_part = int(parts[-1].stem.split("-")[1]) + 1 if parts else 0
+        file_op("config")
+        write_json(cfg_path, {**self.config, "format": RUN_FORMAT})
+        self._done = committed_ids(self.out_dir)
+        numbers = [int(p.stem.split("-")[1]) for sub in ("episodes", "decisions")
+                   for p in part_files(self.out_dir / sub)]
+        self._next_part = max(numbers) + 1 if numbers else 0
         self._appends = 0
-
-    def _read_done_ids(self) -> set[str]:
-        ids: set[str] = set()
-        for p in [self.out_dir / "episodes.parquet", *part_files(self.out_dir / "episodes")]:
-            if p.exists():
-                ids.update(pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist())
-        return ids
 
     def done_episode_ids(self) -> set[str]:
         """Ids of the episodes already written (skip these when resuming)."""
@@ -345,7 +396,9 @@ class RunWriter:
             raise ValueError(f"episodes already written: {dup[:5]}")
         dec = decisions if isinstance(decisions, pa.Table) else decisions_table(list(decisions))
         name = f"part-{self._next_part:05d}.parquet"
+        file_op("decisions-part")
         write_parquet(self.out_dir / "decisions" / name, dec)
+        file_op("episodes-part")
         write_parquet(self.out_dir / "episodes" / name, episodes_table(records, extra))
         self._next_part += 1
         self._done.update(ids)
@@ -354,28 +407,49 @@ class RunWriter:
             self.consolidate()
 
     def consolidate(self) -> dict:
-        """Merges staged parts into the top-level files, rewrites metrics.json, returns the metrics."""
+        """Merges staged parts into the top-level files, rewrites metrics.json, returns the metrics. Each
+        consolidated file is written whole (in either order: rule 2 reads each table on its own), then the
+        parts are deleted."""
         eps, dec = _load(self.out_dir)
         if eps is None:
             return {}
+        file_op("decisions")
         write_parquet(self.out_dir / "decisions.parquet", dec if dec is not None else decisions_table([]))
+        file_op("episodes")
         write_parquet(self.out_dir / "episodes.parquet", eps)
-        for p in part_files(self.out_dir / "episodes"):  # consolidated first, so a crash here loses nothing
+        for p in part_files(self.out_dir / "episodes"):
+            file_op("unlink-episodes-part")
             p.unlink()
+            file_op("unlink-decisions-part")
             (self.out_dir / "decisions" / p.name).unlink(missing_ok=True)
         result = M.compute_metrics(records_from_table(eps), **self._metric_args)
+        file_op("metrics")
         write_json(self.out_dir / "metrics.json", result)
         return result
 
     def finalize(self) -> dict:
-        return self.consolidate()
+        """Consolidates, then closes."""
+        try:
+            return self.consolidate()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Releases the folder (removes the lock) without consolidating: the committed parts stay for a
+        resume. Idempotent; finalize() calls it."""
+        if self._lock is not None:
+            (self.out_dir / LOCK_NAME).unlink(missing_ok=True)  # before unlocking: whoever locks next locks a new file
+            self._lock.close()
+            self._lock = None
 
     def __enter__(self):
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:  # on Ctrl-C / errors the committed parts stay; --resume picks them up
+        if exc_type is None:
             self.finalize()
+        else:  # on Ctrl-C / errors the committed parts stay; --resume picks them up
+            self.close()
         return False
 
 

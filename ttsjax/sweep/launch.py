@@ -68,7 +68,7 @@ def _replace_old(sweep: Sweep) -> None:
         folder = sweep.out / name
         if folder.is_dir() and ((folder / "config.json").exists() or (folder / "episodes").is_dir()):
             shutil.rmtree(folder)
-    for f in ("sweep.json", "summary.csv", "summary.md"):
+    for f in ("summary.csv", "summary.md", "sweep.json"):  # sweep.json last: killed before it, still a sweep
         (sweep.out / f).unlink(missing_ok=True)
     for c in sweep.configs:
         c.status, c.done, c.stored_max = "new", 0, None
@@ -129,7 +129,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
     from ttsjax.evaluation import loop as EV
     from ttsjax.evaluation import results as R
 
-    host = None
+    host, writers = None, {}
     if group.host:
         from ttsjax.policy.vlm.factory import host_proposer
 
@@ -146,7 +146,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         params = [runspec.eval_params(ev, c.args()) for c in members]
         union: dict[tuple, int] = {}          # (split, episode id) -> position in `episodes`
         episodes: list = []
-        writers, remaining, items = {}, {}, []
+        remaining, items = {}, []
         for ci, c in enumerate(members):
             if c.status == "done":
                 continue
@@ -194,5 +194,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         return {"id": group.id, "configurations": [c.name for c in todo], "episodes": len(items),
                 "wall_s": time.perf_counter() - t0, "first_decision_s": first.get("s", 0.0)}
     finally:
+        for writer in writers.values():  # interrupted: unlock the folders, keep their parts for the rerun
+            writer.close()
         if host is not None:
             runspec.close_host(host, sweep.out / todo[0].name)

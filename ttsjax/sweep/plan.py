@@ -1,6 +1,6 @@
 """Where a sweep stands and what it will run: each configuration's status in the sweep folder (new / partial /
-done, refusing a folder the grid no longer describes), the groups of configurations that share one compiled
-program and one seed, and the --dry-run description. Reads only.
+done, refusing a folder the grid no longer describes or that is not a sweep's), the groups of configurations
+that share one compiled program and one seed, and the --dry-run description. Writes nothing.
 """
 
 from __future__ import annotations
@@ -33,15 +33,10 @@ class Group:
 
 
 def done_ids(folder: Path) -> set[str]:
-    import pyarrow.parquet as pq
-
+    """Ids of the episodes committed in a configuration's folder (`results.committed_ids`)."""
     from ttsjax.evaluation import results as R
 
-    ids: set[str] = set()
-    for p in [folder / "episodes.parquet", *R.part_files(folder / "episodes")]:
-        if p.exists():
-            ids.update(pq.read_table(p, columns=["episode_id"]).column("episode_id").to_pylist())
-    return ids
+    return R.committed_ids(folder)
 
 
 def default_out(name: str) -> Path:
@@ -49,8 +44,9 @@ def default_out(name: str) -> Path:
 
 
 def plan(sweep: Sweep, out=None, overwrite: bool = False) -> Sweep:
-    """Where each configuration stands in `out` (new / partial / done), refusals of a changed grid, and the
-    groups. Reads only."""
+    """Where each configuration stands in `out` (new / partial / done), refusals of a changed grid or of a
+    folder that is not a sweep's (SweepMismatchError) or not writable (RunFolderError), and the groups.
+    Writes nothing."""
     from ttsjax.evaluation import results as R
 
     sweep.out = Path(out) if out is not None else default_out(sweep.name)
@@ -58,10 +54,16 @@ def plan(sweep: Sweep, out=None, overwrite: bool = False) -> Sweep:
     old_path = sweep.out / "sweep.json"
     sweep.old = json.loads(old_path.read_text()) if old_path.exists() else None
     sweep.renames = {}
-    if not overwrite:
-        if sweep.old is None and (sweep.out / "config.json").exists():
+    R.check_writable(sweep.out)
+    if sweep.old is None and sweep.out.is_dir():  # a folder that is not a sweep's, with --overwrite too
+        if (sweep.out / "config.json").exists():
             raise SweepMismatchError(f"{sweep.out} holds a `ttsjax run` results folder, not a sweep; "
                                      "choose another --out")
+        foreign = sorted(e.name for e in sweep.out.iterdir())
+        if foreign:
+            raise SweepMismatchError(f"{sweep.out} is not empty and holds no sweep ({foreign[0]} is not a "
+                                     "sweep's: it has no sweep.json); choose another --out")
+    if not overwrite:
         problems = []
         ident = lambda settings: json.dumps(R.jsonable(settings), sort_keys=True)  # noqa: E731
         by_settings = {ident(c.settings): c for c in sweep.configs}
@@ -86,9 +88,13 @@ def plan(sweep: Sweep, out=None, overwrite: bool = False) -> Sweep:
             if c.name in source and (sweep.out / c.name).exists() and c.name not in sweep.renames:
                 problems.append(f"{c.name} exists and {folder.name} holds the same configuration")
                 continue
-            cfg_path = folder / "config.json"
-            if not cfg_path.exists():
+            try:
+                if not R.holds_run(folder):
+                    continue
+            except R.RunFolderError as e:
+                problems.append(str(e))
                 continue
+            cfg_path = folder / "config.json"
             stored = json.loads(cfg_path.read_text())
             if "settings" not in stored:
                 problems.append(f"{folder} holds a run that is not part of a sweep")
