@@ -1,6 +1,7 @@
 """The results folder: round trip, atomic writes, resume, config checks, columns."""
 
 import json
+import os
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -172,3 +173,130 @@ def test_extra_columns_and_context_manager(tmp_path):
     eps, dec, metrics = R.read_run(tmp_path)
     assert eps.column("scene").to_pylist() == ["tiny"] * 3 and dec.num_rows == 0
     assert metrics["all"]["n"] == 3
+
+
+# ---- the commit protocol, the folder check, the lock (issue 12) -------------------------------------------
+
+def test_a_kill_between_the_consolidated_files_duplicates_nothing(tmp_path, monkeypatch):
+    """Consolidation killed after decisions.parquet and before episodes.parquet (issue 12, item 1): the
+    decisions of the staged batches are in decisions.parquet and in their parts; each counts once."""
+    w = write_run(tmp_path, RECORDS[:10], batch=5)                  # consolidated
+    write = R.write_parquet
+
+    def killed_before_episodes(path, table):
+        if path.name == "episodes.parquet":
+            raise KeyboardInterrupt
+        write(path, table)
+
+    monkeypatch.setattr(R, "write_parquet", killed_before_episodes)
+    with pytest.raises(KeyboardInterrupt):
+        w.append(RECORDS[10:20], decisions_for(RECORDS[10:20]))
+    monkeypatch.undo()
+    w.close()
+    n_dec = sum(len(r.waypoints) for r in RECORDS[:20])
+    assert pq.read_table(tmp_path / "decisions.parquet").num_rows == n_dec   # the state the issue describes
+    eps, dec, _ = R.read_run(tmp_path)
+    assert eps.num_rows == 20 and dec.num_rows == n_dec
+    w = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
+    todo = [r for r in RECORDS if r.episode_id not in w.done_episode_ids()]
+    w.append(todo, decisions_for(todo))
+    w.finalize()
+    eps, dec, metrics = R.read_run(tmp_path)
+    keys = list(zip(dec.column("episode_id").to_pylist(), dec.column("step").to_pylist()))
+    assert eps.num_rows == len(RECORDS) and len(keys) == len(set(keys)) == sum(len(r.waypoints) for r in RECORDS)
+    assert metrics["all"]["n"] == len(RECORDS)
+
+
+def test_a_folder_that_holds_no_run_is_refused_before_anything_is_written(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "metrics.json").write_text('{"my": "numbers"}')
+    with pytest.raises(R.RunFolderError, match=r"mine is not empty and holds no ttsjax run \(metrics.json"):
+        R.RunWriter(mine, CONFIG, False)
+    assert [p.name for p in mine.iterdir()] == ["metrics.json"]
+    assert (mine / "metrics.json").read_text() == '{"my": "numbers"}'
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "decisions.parquet").write_text("not parquet")
+    for resume, overwrite in ((False, False), (True, False), (False, True)):
+        with pytest.raises(R.RunFolderError, match="decisions.parquet is not a run's file"):
+            R.RunWriter(stray, CONFIG, resume, overwrite=overwrite)
+    assert [p.name for p in stray.iterdir()] == ["decisions.parquet"]
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text('{"someone": "else"}')
+    with pytest.raises(R.RunFolderError, match="config.json is not a run's"):
+        R.RunWriter(other, CONFIG, True)
+    assert R.check_run_folder(tmp_path / "absent") is False and not (tmp_path / "absent").exists()
+
+
+def test_out_that_cannot_hold_a_run_is_a_clear_error_and_leaves_nothing(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(R.RunFolderError, match="a_file is a file, not a folder"):
+        R.RunWriter(tmp_path / "a_file", CONFIG, False)
+    with pytest.raises(R.RunFolderError, match="a_file is a file, not a folder"):
+        R.RunWriter(tmp_path / "a_file" / "run", CONFIG, False)
+    with pytest.raises(R.RunFolderError, match="cannot write in /proc"):     # a place nobody can write
+        R.RunWriter("/proc/ttsjax-test/run", CONFIG, False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into any folder")
+def test_an_unwritable_folder_is_a_clear_error(tmp_path):
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    try:
+        with pytest.raises(R.RunFolderError, match="cannot write in"):
+            R.RunWriter(locked / "run", CONFIG, False)
+    finally:
+        locked.chmod(0o700)
+
+
+def test_a_failed_start_leaves_a_folder_the_corrected_rerun_takes(tmp_path):
+    """A start that committed no episode (it failed, or was killed) does not block the rerun, whatever its
+    flags; a folder with committed episodes still needs resume or overwrite."""
+    R.RunWriter(tmp_path, {**CONFIG, "par": 9}, False).close()
+    w = R.RunWriter(tmp_path, CONFIG, False, bootstrap=200)
+    assert json.loads((tmp_path / "config.json").read_text())["par"] == CONFIG["par"]
+    w.append(RECORDS[:2], decisions_for(RECORDS[:2]))
+    w.close()
+    with pytest.raises(FileExistsError, match="holds a run"):
+        R.RunWriter(tmp_path, CONFIG, False)
+
+
+def test_a_second_writer_on_a_folder_is_refused(tmp_path):
+    first = R.RunWriter(tmp_path, CONFIG, False, bootstrap=200, consolidate_every=0)
+    first.append(RECORDS[:5], decisions_for(RECORDS[:5]))
+    with pytest.raises(R.RunFolderError, match="being written by another process"):
+        R.RunWriter(tmp_path, CONFIG, True)
+    assert len(R.part_files(tmp_path / "episodes")) == 1          # the refused writer deleted nothing
+    first.finalize()
+    assert not (tmp_path / R.LOCK_NAME).exists()
+    second = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
+    assert second.done_episode_ids() == {r.episode_id for r in RECORDS[:5]}
+    second.close()
+
+
+def test_a_run_written_before_the_format_marker_resumes(tmp_path):
+    write_run(tmp_path, RECORDS[:10]).finalize()
+    cfg = tmp_path / "config.json"
+    cfg.write_text(json.dumps(CONFIG))                               # an old run: no "format"
+    w = R.RunWriter(tmp_path, CONFIG, True, bootstrap=200)
+    assert len(w.done_episode_ids()) == 10 and json.loads(cfg.read_text())["format"] == R.RUN_FORMAT
+    w.close()
+
+
+def test_cli_out_errors_exit_2_without_traceback_or_files(tmp_path, capsys):
+    from ttsjax import cli
+
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "metrics.json").write_text("{}")
+    for out, message in ((tmp_path / "a_file", "a_file is a file, not a folder"),
+                         ("/proc/ttsjax-test", "cannot write in /proc"),
+                         (tmp_path / "mine", "metrics.json is not a run's file")):
+        assert cli.main(["run", "--split", "ci_ts", "--episodes", "2", "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("ttsjax: error: ") and message in err and "Traceback" not in err
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "a_file", "mine", "mine/metrics.json"]
