@@ -306,3 +306,30 @@ def test_the_cli_runs_resumes_and_dry_runs(tmp_path, capsys, monkeypatch, full):
     assert cli.main(["sweep", str(changed), "--out", str(out), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert json.loads((out / "sweep.json").read_text())["complete"]
+
+
+def test_a_folder_that_is_not_a_sweep_is_refused_before_anything_is_written(tmp_path, capsys):
+    grid = write(tmp_path, GRID)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    (tmp_path / "a_file").write_text("x")
+    for out, message in ((mine, "notes.txt is not a sweep's"), (tmp_path / "a_file", "a_file is a file"),
+                         ("/proc/ttsjax-test", "cannot write in /proc")):
+        for flags in ([], ["--overwrite"]):
+            assert cli.main(["sweep", str(grid), "--out", str(out), "--quiet", *flags]) == 2
+            err = capsys.readouterr().err
+            assert err.startswith("ttsjax: error: ") and message in err and "Traceback" not in err
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"] and (mine / "notes.txt").read_text() == "mine"
+
+
+def test_a_configuration_folder_holding_other_files_is_refused(tmp_path, full):
+    grid, result = full
+    out = tmp_path / "out"
+    shutil.copytree(result["out"], out)
+    folder = out / "c002_par2_safety-corridor_alpha5"
+    shutil.rmtree(folder)
+    folder.mkdir()
+    (folder / "decisions.parquet").write_text("stray")
+    with pytest.raises(S.SweepMismatchError, match="decisions.parquet is not a run's file"):
+        S.plan(S.load_sweep(grid), out)
