@@ -63,9 +63,14 @@ def has_committed(path: Path) -> bool:
     return (path / "episodes.parquet").is_file() or bool(part_files(path / "episodes"))
 
 
+# what a run's host proposer writes before the RunWriter opens (policy.vlm.factory, runspec.close_host)
+HOST_FILES = frozenset({"vlm_calls.jsonl.gz", "vlm_stats.json"})
+
+
 def _start_leftover(entry: Path) -> bool:
-    """What a writer killed before its config.json leaves: the lock, temporaries, empty part folders."""
-    return entry.name == LOCK_NAME or fnmatch.fnmatch(entry.name, TMP_PATTERN) or (
+    """What a start leaves before its config.json: the lock, temporaries, empty part folders, the host
+    proposer's record and statistics."""
+    return entry.name in HOST_FILES | {LOCK_NAME} or fnmatch.fnmatch(entry.name, TMP_PATTERN) or (
         entry.name in ("episodes", "decisions") and entry.is_dir() and not any(entry.iterdir()))
 
 
