@@ -59,7 +59,16 @@ def test_round_trip_and_columns(tmp_path):
     expect = M.compute_metrics(RECORDS, bootstrap=200)
     assert M.compute_metrics(back, bootstrap=200) == expect
     assert metrics == json.loads(json.dumps(expect))
-    assert metrics["all"]["SR"] == pytest.approx(100 * np.mean(eps.column("success").to_numpy()))
+    # the stored metrics against a plain NumPy recomputation from the stored columns (not compute_metrics)
+    col = {c: np.asarray(eps.column(c).to_pylist()) for c in ("split", "success", "oracle_success", "ne", "spl")}
+    for split in ["all", *sorted(set(col["split"]))]:
+        sel = np.ones(len(col["split"]), bool) if split == "all" else col["split"] == split
+        m = metrics[split]
+        assert m["SR"] == pytest.approx(100 * col["success"][sel].mean())
+        assert m["OSR"] == pytest.approx(100 * np.logical_or(col["oracle_success"], col["success"])[sel].mean())
+        assert m["NE"] == pytest.approx(col["ne"][sel].mean())
+        assert m["SPL"] == pytest.approx(100 * col["spl"][sel].mean())
+        assert m["SR_n"] == sel.sum()
     row = dec.slice(0, 1).to_pylist()[0]
     first = decisions_for(RECORDS[:10])[0]
     np.testing.assert_allclose(row["candidates"], first.candidates)

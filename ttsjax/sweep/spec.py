@@ -70,6 +70,14 @@ def surrogate_fields() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(proposers.SurrogateParams))
 
 
+def surrogate_default(key: str) -> float:
+    """The `SurrogateParams` default of a `surrogate.<field>` key."""
+    from ttsjax.policy import proposers
+
+    field = key[len("surrogate."):]
+    return float(next(f.default for f in dataclasses.fields(proposers.SurrogateParams) if f.name == field))
+
+
 def role_of(key: str) -> str:
     if key.startswith("surrogate."):
         return "traced"
@@ -413,6 +421,9 @@ def expand(raw: dict, source=None) -> tuple[str, list[Configuration], list[str]]
     varied = list(grid)
     for inc in includes:
         varied += [k for k in inc if k not in varied]
+    # a surrogate knob set only by some configurations takes its default in the others, so that every
+    # configuration states its value (summary columns, duplicate detection)
+    base.update({k: surrogate_default(k) for k in varied if k.startswith("surrogate.") and k not in base})
     entries: list[tuple[str, dict]] = []
     if grid or not includes:
         keys = list(grid)

@@ -1,0 +1,95 @@
+"""Sweep keys that change the surrogate (`reflection`, `surrogate.<field>`) and `--overwrite`, in closed loop:
+each configuration equals a run whose parameters were set by hand, and the knob has the effect it names."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pyarrow.parquet as pq
+
+from ttsjax import cli
+from ttsjax import sweep as S
+from ttsjax.evaluation import loop as EV
+from ttsjax.policy import proposers as P
+from ttsjax.world import episodes
+
+FIXED = """[fixed]
+split = "ci_ts"
+episodes = 4
+engine = "rigid"
+resolution = 8
+max_decisions = 12
+decision_time = 3.0
+batch_size = 4
+par = 2
+ser = 2
+"""
+GRID = FIXED + """
+[grid]
+reflection = ["helps", "neutral"]
+
+[[include]]
+"surrogate.step_median" = 3.0
+"""
+CONFIG = EV.EvalConfig(p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12, decision_time=3.0,
+                       batch_size=4)
+
+
+def _decisions(folder):
+    return pq.read_table(folder / "decisions.parquet").sort_by([("episode_id", "ascending"), ("step", "ascending")])
+
+
+def _step_lengths(folder):
+    dec = _decisions(folder).to_pylist()
+    return np.array([np.linalg.norm(np.subtract(d["waypoint"], d["position"])) for d in dec])
+
+
+def test_reflection_and_surrogate_knobs_equal_hand_set_parameters_and_act(tmp_path):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(GRID)
+    result = S.run_sweep(grid, tmp_path / "out")
+    configs = S.load_sweep(grid).configs
+    names = [c.name for c in configs]
+    assert len(names) == 3
+    # the knob only the include sets is stated, at its default, by the other configurations
+    assert [c.settings["surrogate.step_median"] for c in configs] == [P.SurrogateParams().step_median, 8.0, 3.0]
+    ev = EV.Evaluator(CONFIG)
+    base = ev.default_params(2, 2)
+    by_hand = {
+        names[0]: base,
+        names[1]: base.replace(proposer=base.proposer.replace(
+            **{k: jnp.float32(v) for k, v in P.REFLECTION_NEUTRAL.items()})),
+        names[2]: base.replace(proposer=base.proposer.replace(step_median=jnp.float32(3.0))),
+    }
+    eps = episodes.load_split("ci_ts")[:4]
+    for name, params in by_hand.items():
+        _, ref, _ = EV.evaluate(eps, CONFIG, params, evaluator=ev, out_dir=tmp_path / f"ref_{name}")
+        got = json.loads((result["out"] / name / "metrics.json").read_text())
+        for key in ("SR", "OSR", "NE", "SPL"):
+            assert got["all"][key] == ref["all"][key], (name, key)
+        assert _decisions(result["out"] / name).equals(_decisions(tmp_path / f"ref_{name}")), name
+    helps, neutral, short = (result["out"] / n for n in names)
+    # neutral reflection: the refined candidates are no longer pulled toward the target, so round 1 differs
+    rounds = [[d["candidates"] for d in _decisions(f).to_pylist()] for f in (helps, neutral)]
+    assert not np.allclose(np.asarray(rounds[0][0][1]), np.asarray(rounds[1][0][1]))
+    # a 3 m median step instead of 8 m: the flown steps are shorter
+    assert np.median(_step_lengths(short)) < 0.75 * np.median(_step_lengths(helps))
+
+
+def test_overwrite_replaces_a_finished_sweep_with_the_new_grid(tmp_path, capsys):
+    grid = tmp_path / "grid.toml"
+    grid.write_text(FIXED + "\n[grid]\nalpha = [5.0, 10.0]\n")
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(grid), "--out", str(out), "--quiet"]) == 0
+    old = sorted(p.name for p in out.iterdir() if p.is_dir())
+    grid.write_text(FIXED + "\n[grid]\nalpha = [20.0]\n")
+    assert cli.main(["sweep", str(grid), "--out", str(out), "--quiet"]) == 2       # refused without --overwrite
+    assert "--overwrite" in capsys.readouterr().err
+    assert cli.main(["sweep", str(grid), "--out", str(out), "--quiet", "--overwrite"]) == 0
+    new = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert len(old) == 2 and len(new) == 1 and not set(old) & set(new)
+    fresh = tmp_path / "fresh"
+    assert cli.main(["sweep", str(grid), "--out", str(fresh), "--quiet"]) == 0
+    assert (out / "summary.csv").read_text() == (fresh / "summary.csv").read_text()
+    assert json.loads((out / new[0] / "metrics.json").read_text()) == json.loads(
+        (fresh / new[0] / "metrics.json").read_text())
