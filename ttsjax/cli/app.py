@@ -10,14 +10,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ttsjax.cli.common import run_command
+from ttsjax.cli.common import Parser, run_command
 from ttsjax.cli.rescore import add_rescore_parser
 from ttsjax.cli.run import add_run_parser
 from ttsjax.cli.sweep import add_sweep_parser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ttsjax", description=__doc__.splitlines()[0])
+    parser = Parser(prog="ttsjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command")
     add_run_parser(sub)
     add_rescore_parser(sub)

@@ -9,19 +9,41 @@ import sys
 from pathlib import Path
 
 from ttsjax.evaluation.options import SettingsError
+from ttsjax.world.scene import SceneFormatError
 
 
 class CliError(Exception):
     """A user error: printed without a traceback, exit code 2 (as is the evaluation layer's SettingsError)."""
 
 
+# Every exception that means "the user's input is wrong", wherever below the CLI it is found: a command line
+# (CliError), run settings (SettingsError), a map or episode file (SceneFormatError and its EpisodeFormatError;
+# the world layer cannot import the evaluation layer's SettingsError, so the one error path names it here).
+USER_ERRORS = (CliError, SettingsError, SceneFormatError)
+
+
+def user_error(message) -> int:
+    """Print the one-line user error and give its exit code, 2."""
+    print(f"ttsjax: error: {message}", file=sys.stderr)
+    return 2
+
+
 def run_command(func, args) -> int:
-    """Run a parsed command; a user error (CliError, SettingsError) prints `ttsjax: error: ...` and gives 2."""
+    """Run a parsed command; a user error (`USER_ERRORS`) prints `ttsjax: error: ...` and gives 2."""
     try:
         return int(func(args) or 0)
-    except (CliError, SettingsError) as e:
-        print(f"ttsjax: error: {e}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as e:
+        return user_error(e)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse's parser whose usage errors (an unknown flag, `--seed abc`) are the one user-error line too:
+    the usage, then `ttsjax: error: ...`, exit 2. Subparsers inherit the class."""
+
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        command = self.prog.split(" ", 1)[1:]          # "ttsjax scene show" -> "scene show: ..."
+        sys.exit(user_error(": ".join(command + [message])))
 
 
 def setup_jax():

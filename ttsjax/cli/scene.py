@@ -30,7 +30,7 @@ import argparse
 import re
 import sys
 
-from ttsjax.cli.common import CliError, run_command, setup_jax
+from ttsjax.cli.common import CliError, Parser, run_command, setup_jax
 
 
 class SceneCliError(CliError):
@@ -47,10 +47,7 @@ def _episodes(split: str):
     if split not in E.SPLITS:
         raise SceneCliError(f"unknown split {split!r}; valid splits: {', '.join(E.SPLITS)}")
     if E.split_path(split).exists():
-        try:
-            return E.load_split(split)
-        except E.EpisodeFormatError as e:
-            raise SceneCliError(str(e)) from None
+        return E.load_split(split)      # a malformed file's EpisodeFormatError takes the one error path
     parent = E.SPLITS[split].parent
     if parent is not None and E.split_path(parent).exists():
         return splits_lib.generate_split(split, parent=E.load_split(parent))
@@ -163,7 +160,7 @@ def add_scene_commands(subparsers) -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Standalone entry: `main(["list", "ts"])` is `ttsjax scene list ts`."""
-    parser = argparse.ArgumentParser(prog="ttsjax")
+    parser = Parser(prog="ttsjax")
     add_scene_commands(parser.add_subparsers(dest="command"))
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(["scene"] + argv)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ttsjax.cli.common import CliError, setup_jax
+from ttsjax.cli.common import CliError, positive_int, setup_jax
+from ttsjax.sweep.spec import MAX_CONFIGURATIONS
 
 
 def add_sweep_parser(sub) -> argparse.ArgumentParser:
@@ -17,6 +18,8 @@ def add_sweep_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the sweep in --out")
     p.add_argument("--dry-run", action="store_true", help="print the expanded configurations and groups; run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--max-configurations", type=positive_int, default=MAX_CONFIGURATIONS,
+                   help="refuse a grid that expands to more configurations (counted before expanding)")
     p.set_defaults(func=cmd_sweep)
     return p
 
@@ -32,7 +35,7 @@ def cmd_sweep(args) -> int:
         f"--{k.replace('_', '-')}" for k in ("overwrite", "dry_run", "quiet") if getattr(args, k)]
     sweep = None
     try:
-        sweep = plan(load_sweep(args.grid), args.out, args.overwrite)
+        sweep = plan(load_sweep(args.grid, args.max_configurations), args.out, args.overwrite)
         if args.dry_run:
             print(describe(sweep))
             return 0

@@ -50,28 +50,38 @@ class Option:
     def problem(self, value, name: str, ranges: bool = True) -> str | None:
         """What is wrong with a number (or weight triple) of this option, or None; `name` is how the message
         names it (`--max-speed` or `max_speed`). ranges=False: finiteness (and the weights' sign) only."""
-        if value is None or self.kind not in ("float", "weights"):
+        if value is None or self.kind not in ("float", "weights", "int", "posint"):
             return None
         if self.kind == "weights":
             if not all(math.isfinite(x) and x >= 0 for x in value):
                 return f"{name} must be finite and non-negative, got {list(value)}"
             return None
-        if not math.isfinite(value):
+        if self.kind == "float" and not math.isfinite(value):
             return f"{name} must be finite, got {value}"
-        if not ranges or (self.low is None and self.high is None):
+        if not ranges:
             return None
-        below = self.low is not None and (value <= self.low if self.low_open else value < self.low)
-        above = self.high is not None and (value >= self.high if self.high_open else value > self.high)
-        if not (below or above):
-            return None
-        if self.high is None and self.low == 0 and self.low_open:
-            return f"{name} must be positive, got {value}"
-        lo, hi = "(" if self.low_open else "[", ")" if self.high_open else "]"
-        return f"{name} must be in {lo}{_num(self.low)}, {_num(self.high)}{hi}, got {value}"
+        return range_problem(value, name, self.low, self.high, self.low_open, self.high_open)
+
+
+def range_problem(value, name: str, low=None, high=None, low_open: bool = False, high_open: bool = False):
+    """What is wrong with a finite number outside [low, high] (an end None: unbounded; *_open: excluded), or
+    None. One wording for every range a user can break: run options and surrogate knobs alike."""
+    below = low is not None and (value <= low if low_open else value < low)
+    above = high is not None and (value >= high if high_open else value > high)
+    if not (below or above):
+        return None
+    if high is None and low == 0 and low_open:
+        return f"{name} must be positive, got {value}"
+    if high is None and not low_open:
+        return f"{name} must be >= {_num(low)}, got {value}"
+    lo, hi = "(" if low_open else "[", ")" if high_open else "]"
+    return f"{name} must be in {lo}{_num(low)}, {_num(high)}{hi}, got {value}"
 
 
 def _num(x) -> str:
-    return "inf" if x is None else f"{x:g}"
+    if x is None:
+        return "inf"
+    return str(x) if isinstance(x, int) else f"{x:g}"
 
 
 def opt(kind: str, default, role: str, help: str | None = None, **meta):
@@ -84,6 +94,12 @@ def opt(kind: str, default, role: str, help: str | None = None, **meta):
 
 POSITIVE = dict(low=0.0, low_open=True)
 PROBABILITY = dict(low=0.0, high=1.0)
+# `jax.random.PRNGKey` keeps the low 32 bits of a seed (without x64), so seeds 2**32 apart would draw the same
+# episodes, and a seed from 2**63 up overflows: seeds are the uint32 range.
+SEED_RANGE = dict(low=0, high=2**32 - 1)
+# seconds; one decision is one `lax.scan` of decision_time / 0.01 s physics steps: 1e9 s overflowed its int32
+# length mid-run, and a minute of blind flight per decision is far outside the paper's 5 s.
+MAX_DECISION_TIME = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,11 +127,12 @@ class RunOptions:
     engine: str = opt("str", "mjx", "static", "flight physics: mjx (default) or rigid")
     max_decisions: int = opt("posint", 200, "static")
     max_speed: float = opt("float", 2.0, "traced", "flight speed cap, m/s", **POSITIVE)
-    decision_time: float = opt("float", 5.0, "static", "seconds flown per decision", **POSITIVE)
+    decision_time: float = opt("float", 5.0, "static", "seconds flown per decision",
+                                **POSITIVE, high=MAX_DECISION_TIME)
     false_stop_prob: float = opt("float", 0.0, "traced",
                                  "probability that a visible look-alike distractor triggers a stop", **PROBABILITY)
     batch_size: int = opt("posint", 64, "static")
-    seed: int = opt("int", 0, "run")
+    seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")
     overwrite: bool = opt("bool", False, "sweep", "replace an existing run in --out")
@@ -127,14 +144,16 @@ class RunOptions:
                         group="vlm")
     model: str | None = opt("str", None, "host", "model name as the server knows it", group="vlm")
     api_key_env: str = opt("str", "OPENAI_API_KEY", "host", "environment variable holding the API key", group="vlm")
-    max_concurrency: int = opt("int", 8, "host", "HTTP requests in flight at most", group="vlm")
-    timeout: float = opt("float", 60.0, "host", "socket timeout per request, seconds", group="vlm")
-    max_retries: int = opt("int", 4, "host", "retries on 429/5xx/timeouts/connection errors", group="vlm")
-    temperature: float = opt("float", 0.7, "host", group="vlm")
-    max_tokens: int = opt("int", 256, "host", "completion tokens per reply at most", group="vlm")
+    max_concurrency: int = opt("posint", 8, "host", "HTTP requests in flight at most", group="vlm")
+    timeout: float = opt("float", 60.0, "host", "socket timeout per request, seconds", **POSITIVE, group="vlm")
+    max_retries: int = opt("int", 4, "host", "retries on 429/5xx/timeouts/connection errors", low=0,
+                           group="vlm")
+    temperature: float = opt("float", 0.7, "host", "sampling temperature (the OpenAI API's range)", low=0.0,
+                               high=2.0, group="vlm")
+    max_tokens: int = opt("posint", 256, "host", "completion tokens per reply at most", group="vlm")
     image_source: str = opt("str", "auto", "host", "rgb (MuJoCo renderer, needs GL), depth (grayscale depth "
                             "views), auto", choices=("auto", "rgb", "depth"), group="vlm")
-    image_size: int = opt("int", 256, "host", "rendered view size, pixels (square)", group="vlm")
+    image_size: int = opt("posint", 256, "host", "rendered view size, pixels (square)", group="vlm")
     record: str | None = opt("str", None, "host", "append every call and reply to this JSONL(.gz) (default with "
                              "--vlm openai: <run folder>/vlm_calls.jsonl.gz)", group="vlm")
     replay: str | None = opt("str", None, "host", "record to answer from (--vlm replay)", group="vlm")

@@ -33,14 +33,19 @@ def resolve_splits(text: str) -> list[str]:
 
 
 def load_episodes(args) -> tuple[list[str], list]:
-    """(split names, episodes): every split of `args.split`, the first `args.episodes` of each."""
+    """(split names, episodes): every split of `args.split`, the first `args.episodes` of each. The maps they
+    fly in are read here too (cached, so the evaluator reads them again for free): a malformed episode or map
+    file raises its `SceneFormatError` before a run writes anything."""
     from ttsjax.world import episodes as E
+    from ttsjax.world import maps
 
     splits = resolve_splits(args.split)
     eps = []
     for s in splits:
         chosen = E.load_split(s)
         eps += chosen[: args.episodes] if args.episodes else chosen
+    for name in dict.fromkeys(e.scene for e in eps):
+        maps.load_map(name)
     return splits, eps
 
 

@@ -19,6 +19,7 @@ from ttsjax.policy import pipeline, registry
 from ttsjax.sim import assistant, flight
 from ttsjax.sim import depth as depth_lib
 from ttsjax.sim.quadrotor import ControllerGains
+from ttsjax.world.episodes import MAX_DISTRACTORS
 
 TERM_RUNNING = -1
 TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps")
@@ -44,7 +45,7 @@ class EvalConfig:
     batch_size: int = 64
     no_progress_window: int = 10
     stop_range: float = 18.0
-    max_distractors: int = 4
+    max_distractors: int = MAX_DISTRACTORS
     geom_bucket: int = 256
     path_bucket: int = 64
 

@@ -65,6 +65,25 @@ class EpisodeInfo:
     distractor_valid: jax.Array
 
 
+# Valid ranges of the surrogate's knobs, as metadata of the fields (`knob_ranges()`): the sweep's
+# `surrogate.<field>` keys are checked against them with the run options' wording
+# (`ttsjax.evaluation.options.range_problem`). low / high None: unbounded; low_open: low itself excluded.
+PROBABILITY = dict(low=0.0, high=1.0)
+POSITIVE = dict(low=0.0, low_open=True)
+NON_NEGATIVE = dict(low=0.0)
+ANY = {}
+
+
+def knob(default: float, valid: dict):
+    """A `SurrogateParams` field: its default and its valid range (`valid`, one of the dicts above)."""
+    return struct.field(default=default, metadata={"range": dict(valid)})
+
+
+def knob_ranges() -> dict[str, dict]:
+    """{field: range dict (low, high, low_open)} of every `SurrogateParams` knob, in field order."""
+    return {f.name: f.metadata.get("range", {}) for f in dataclasses.fields(SurrogateParams)}
+
+
 @struct.dataclass
 class SurrogateParams:
     """Knobs of the surrogate VLM (all traced; they can be swept without recompiling). Metres, radians.
@@ -93,30 +112,30 @@ class SurrogateParams:
     (+ quote_tokens in a refinement prompt); completion = completion_tokens.
     """
 
-    visibility_range: jax.Array = 40.0
-    bearing_noise: jax.Array = 0.2
-    range_noise: jax.Array = 0.15
-    p_confuse: jax.Array = 0.3
-    blind_bearing_noise: jax.Array = 0.6
-    p_follow_hint: jax.Array = 0.2
-    p_obstacle_aware: jax.Array = 0.85
-    clear_margin: jax.Array = 3.0
-    approach_margin: jax.Array = 3.0
-    step_median: jax.Array = 8.0
-    step_sigma: jax.Array = 0.4
-    step_max: jax.Array = 15.0
-    down_bias: jax.Array = 0.8
-    notice_factor: jax.Array = 0.3
-    p_correct: jax.Array = 0.4
-    p_avoid: jax.Array = 0.5
-    refine_noise_scale: jax.Array = 0.5
-    anchor: jax.Array = 0.5
-    avoid_margin: jax.Array = 3.0
-    prompt_text_tokens: jax.Array = 380.0
-    image_tokens: jax.Array = 64.0
-    history_tokens: jax.Array = 6.0
-    quote_tokens: jax.Array = 60.0
-    completion_tokens: jax.Array = 40.0
+    visibility_range: jax.Array = knob(40.0, POSITIVE)
+    bearing_noise: jax.Array = knob(0.2, NON_NEGATIVE)
+    range_noise: jax.Array = knob(0.15, NON_NEGATIVE)
+    p_confuse: jax.Array = knob(0.3, PROBABILITY)
+    blind_bearing_noise: jax.Array = knob(0.6, NON_NEGATIVE)
+    p_follow_hint: jax.Array = knob(0.2, PROBABILITY)
+    p_obstacle_aware: jax.Array = knob(0.85, PROBABILITY)
+    clear_margin: jax.Array = knob(3.0, NON_NEGATIVE)
+    approach_margin: jax.Array = knob(3.0, NON_NEGATIVE)
+    step_median: jax.Array = knob(8.0, POSITIVE)
+    step_sigma: jax.Array = knob(0.4, NON_NEGATIVE)
+    step_max: jax.Array = knob(15.0, POSITIVE)
+    down_bias: jax.Array = knob(0.8, ANY)
+    notice_factor: jax.Array = knob(0.3, NON_NEGATIVE)
+    p_correct: jax.Array = knob(0.4, PROBABILITY)
+    p_avoid: jax.Array = knob(0.5, PROBABILITY)
+    refine_noise_scale: jax.Array = knob(0.5, NON_NEGATIVE)
+    anchor: jax.Array = knob(0.5, PROBABILITY)
+    avoid_margin: jax.Array = knob(3.0, NON_NEGATIVE)
+    prompt_text_tokens: jax.Array = knob(380.0, NON_NEGATIVE)
+    image_tokens: jax.Array = knob(64.0, NON_NEGATIVE)
+    history_tokens: jax.Array = knob(6.0, NON_NEGATIVE)
+    quote_tokens: jax.Array = knob(60.0, NON_NEGATIVE)
+    completion_tokens: jax.Array = knob(40.0, NON_NEGATIVE)
 
 
 REFLECTION_NEUTRAL = dict(p_correct=0.0, p_avoid=0.0, refine_noise_scale=1.0)

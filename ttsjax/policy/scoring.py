@@ -29,13 +29,19 @@ Defined results for degenerate input (never NaN in the total):
   - v_tar of zero length or non-finite (at the goal, unknown goal): S_tar = 0.5 for every candidate;
   - a non-finite candidate (or position): all terms 0 and total = INVALID_SCORE (below any valid total);
   - depth: +inf and values above `max_depth` are clipped to `max_depth`, NaN and negatives count as 0 m
-    (unknown is unsafe); no pixels at all (K, H or W = 0) gives d = max_depth.
+    (unknown is unsafe); no pixels at all (K, H or W = 0) gives d = max_depth, in "paper" and "corridor";
+  - roi = NaN: no region of interest can be read, so d = 0 m in "paper" (unknown is unsafe; `ttsjax run`
+    refuses it before this); roi <= 0 still reads the centre pixel(s), roi >= 1 the whole view;
+  - no candidates (N = 0): `score` gives (..., 0) terms;
+  - `select` with nothing to select (N = 0, or every candidate masked out by `valid` or non-finite): index -1
+    and the current position as waypoint (stay in place): NaN only where the position itself is.
 Weights, alpha and roi are traced (they may carry batch axes that broadcast against the leading shape);
 changing them never recompiles.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import jax
@@ -89,7 +95,9 @@ def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 1
     # minimum means 0; clipping after the minimum equals clipping every pixel (clip is monotone).
     outside = jnp.where(roi_mask(h, w, roi), 0.0, max_depth).astype(depth.dtype)[..., None, :, :]
     m = jnp.min(jnp.min(jnp.maximum(depth, outside), axis=-1), axis=(-2, -1))
-    return jnp.where(jnp.isnan(m), 0.0, jnp.clip(m, 0.0, max_depth))
+    # a NaN roi selects no pixel, which would read as the safest max_depth: count it as 0 m instead
+    unknown = jnp.isnan(m) | jnp.isnan(jnp.asarray(roi, jnp.float32))
+    return jnp.where(unknown, 0.0, jnp.clip(m, 0.0, max_depth))
 
 
 def corridor_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, *, samples: int = 16,
@@ -128,10 +136,10 @@ def _leading(*shapes) -> tuple[int, ...]:
 
 def _batched(fn, lead: tuple[int, ...], args, core_ndims):
     """Broadcast every arg to `lead` + its core shape, vmap `fn` over the flattened leading axes, unflatten."""
-    flat = []
+    flat, size = [], math.prod(lead)      # not reshape(-1, ...): -1 is ambiguous when a core axis is 0
     for a, nd in zip(args, core_ndims):
         core = a.shape[a.ndim - nd:] if nd else ()
-        flat.append(jnp.broadcast_to(a, lead + core).reshape((-1,) + core))
+        flat.append(jnp.broadcast_to(a, lead + core).reshape((size,) + core))
     out = jax.vmap(fn)(*flat)
     return out.reshape(lead + out.shape[1:])
 
@@ -199,9 +207,10 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
         if geoms is None:
             raise ValueError("safety='geometric' needs geoms (a collision.DeviceGeoms)")
         lead = _leading(cand.shape[:-2], pos.shape[:-1])
-        cb = jnp.broadcast_to(cand, lead + (n, 3)).reshape(-1, n, 3)
-        pb = jnp.broadcast_to(pos, lead + (3,)).reshape(-1, 3)
-        gb = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), geoms)
+        size = math.prod(lead)
+        cb = jnp.broadcast_to(cand, lead + (n, 3)).reshape(size, n, 3)
+        pb = jnp.broadcast_to(pos, lead + (3,)).reshape(size, 3)
+        gb = jax.tree.map(lambda x: x.reshape((size,) + x.shape[len(lead):]), geoms)
         clearance = jax.vmap(lambda c, p, g: geometric_clearance(c, p, g, samples=samples,
                                                                  max_depth=max_depth))(cb, pb, gb)
         clearance = clearance.reshape(lead + (n,))
@@ -246,12 +255,19 @@ def select(candidates, position, goal, depth=None, *, valid=None, **kwargs) -> S
     maximum); ties go to the lowest index. Keyword arguments are those of `score`."""
     terms = score(candidates, position, goal, depth, **kwargs)
     total = terms.total
+    selectable = total > INVALID_SCORE            # finite (a non-finite candidate scores INVALID_SCORE)
     if valid is not None:
+        selectable = selectable & valid
         total = jnp.where(valid, total, 2 * INVALID_SCORE)
-    index = jnp.argmax(total, axis=-1).astype(jnp.int32)
     cand = jnp.broadcast_to(jnp.asarray(candidates, jnp.float32), total.shape + (3,))
+    stay = jnp.broadcast_to(jnp.asarray(position, jnp.float32), total.shape[:-1] + (3,))
+    if total.shape[-1] == 0:                      # N = 0 (static): argmax of nothing
+        return Selection(index=jnp.full(total.shape[:-1], -1, jnp.int32), waypoint=stay, scores=terms)
+    index = jnp.argmax(total, axis=-1).astype(jnp.int32)
     waypoint = jnp.take_along_axis(cand, index[..., None, None], axis=-2)[..., 0, :]
-    return Selection(index=index, waypoint=waypoint, scores=terms)
+    some = jnp.any(selectable, axis=-1)
+    return Selection(index=jnp.where(some, index, -1), waypoint=jnp.where(some[..., None], waypoint, stay),
+                     scores=terms)
 
 
 def noisy_goal(key, target, position, *, sigma_abs=2.0, sigma_rel=0.1):

@@ -1,7 +1,6 @@
 """What a grid file says: reading .toml / .yaml, the keys a grid may set (generated from `RunOptions`), coercing
 and validating values, expanding [fixed] / [grid] / [[include]] into configurations (`GridError` lists every
-problem found), and `load_sweep`.
-"""
+problem found), and `load_sweep`."""
 
 from __future__ import annotations
 
@@ -16,7 +15,7 @@ import re
 from pathlib import Path
 
 from ttsjax.evaluation import runspec
-from ttsjax.evaluation.options import OPTIONS, Option, SettingsError
+from ttsjax.evaluation.options import OPTIONS, Option, SettingsError, range_problem
 
 try:
     import tomllib
@@ -28,6 +27,9 @@ TOP_LEVEL = ("name", "description", "fixed", "grid", "include")
 # config.json keys that do not change any episode's result: not compared when a configuration resumes
 RESUME_IGNORED = frozenset({"resume", "overwrite", "out_dir", "notes", "sweep", "eval.batch_size"})
 MAX_LISTED = 40                 # problems printed at most (GridError.problems has all)
+# configurations a grid may expand to (`ttsjax sweep --max-configurations` raises it); checked on the list
+# lengths before expanding: a 10^6-configuration grid took minutes just to validate and print
+MAX_CONFIGURATIONS = 10_000
 
 
 class SweepError(Exception):
@@ -64,10 +66,15 @@ def run_options() -> dict[str, Option]:
 
 
 @functools.lru_cache(maxsize=1)
-def surrogate_fields() -> tuple[str, ...]:
+def surrogate_ranges() -> dict[str, dict]:
+    """{field: valid range} of the `surrogate.<field>` keys (metadata of the `SurrogateParams` fields)."""
     from ttsjax.policy import proposers
 
-    return tuple(f.name for f in dataclasses.fields(proposers.SurrogateParams))
+    return proposers.knob_ranges()
+
+
+def surrogate_fields() -> tuple[str, ...]:
+    return tuple(surrogate_ranges())
 
 
 def role_of(key: str) -> str:
@@ -113,7 +120,8 @@ def _coerce(key: str, v):
     if key.startswith("surrogate."):
         if not _number(v) or not math.isfinite(v):
             return None, f"expected a finite number, got {v!r} ({_type_name(v)})"
-        return float(v), None
+        problem = range_problem(float(v), key, **surrogate_ranges()[key[len("surrogate."):]])
+        return (None, problem) if problem else (float(v), None)
     opt = run_options()[key]
     if v is None:
         return (None, None) if opt.nullable else (None, f"expected {_expected(opt)}, got null")
@@ -148,8 +156,8 @@ def _coerce(key: str, v):
 
 
 def _expected(opt: Option) -> str:
-    return {"bool": "true or false", "posint": "an integer >= 1", "int": "an integer", "float": "a number",
-            "weights": "3 numbers", "str": "a string"}[opt.kind]
+    return dict(bool="true or false", posint="an integer >= 1", int="an integer", float="a number",
+                weights="3 numbers", str="a string")[opt.kind]
 
 
 # ---- grid files ----------------------------------------------------------------------------------------
@@ -165,22 +173,32 @@ def read_grid_file(path) -> tuple[dict, str, str]:
         text = path.read_text()
     except OSError as e:
         raise GridError([f"cannot read the file: {e.strerror or e}"], path) from None
-    if fmt == "toml":
-        try:
-            raw = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
-            raise GridError([f"cannot parse as TOML: {e}"], path) from None
-    else:
-        import yaml
+    import yaml
 
-        try:
-            raw = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise GridError([f"cannot parse as YAML: {' '.join(str(e).split())}"], path) from None
-        raw = {} if raw is None else raw
+    try:
+        raw = tomllib.loads(text) if fmt == "toml" else yaml.load(text, Loader=_unique_key_loader())
+    except (tomllib.TOMLDecodeError, yaml.YAMLError) as e:
+        raise GridError([f"cannot parse as {fmt.upper()}: {' '.join(str(e).split())}"], path) from None
+    raw = {} if raw is None else raw
     if not isinstance(raw, dict):
         raise GridError([f"the top level must be a table of keys, got {_type_name(raw)}"], path)
     return raw, text, fmt
+
+
+@functools.lru_cache(maxsize=1)
+def _unique_key_loader():
+    """yaml.SafeLoader refusing a key repeated in one mapping (plain YAML keeps the last one silently)."""
+    import yaml
+
+    def mapping(loader, node, deep=False):
+        keys = [loader.construct_object(k, deep=deep) for k, _ in node.value]
+        for i, key in enumerate(keys):
+            if key in keys[:i]:
+                raise yaml.constructor.ConstructorError("while constructing a mapping", node.start_mark,
+                                                        f"found duplicate key {key!r}", node.value[i][0].start_mark)
+        return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+    return type("UniqueKeyLoader", (yaml.SafeLoader,), {"construct_mapping": mapping})
 
 
 @dataclasses.dataclass
@@ -204,8 +222,7 @@ class Configuration:
         """The settings as a `ttsjax run` argument namespace (what the shared builders take)."""
         plain = {k: v for k, v in self.settings.items() if not k.startswith("surrogate.")}
         knobs = {k[len("surrogate."):]: v for k, v in self.settings.items() if k.startswith("surrogate.")}
-        return argparse.Namespace(**plain, surrogate=knobs, out=None, resume=True, overwrite=False, quiet=True,
-                                  **extra)
+        return argparse.Namespace(**plain, surrogate=knobs, out=None, resume=True, overwrite=False, quiet=True, **extra)
 
 
 @dataclasses.dataclass
@@ -249,10 +266,8 @@ def _flat(entries) -> dict:
     """TOML reads `surrogate.p_correct = 0.4` as a table {"surrogate": {"p_correct": 0.4}}: flatten it."""
     flat = {}
     for key, value in (entries if isinstance(entries, dict) else {}).items():
-        if key == "surrogate" and isinstance(value, dict):
-            flat.update({f"surrogate.{k}": v for k, v in value.items()})
-        else:
-            flat[key] = value
+        nested = key == "surrogate" and isinstance(value, dict)
+        flat.update({f"surrogate.{k}": v for k, v in value.items()} if nested else {key: value})
     return flat
 
 
@@ -370,8 +385,10 @@ def _where(settings: dict, varied: list) -> str:
     return f" ({shown})" if shown else ""
 
 
-def expand(raw: dict, source=None) -> tuple[str, list[Configuration], list[str]]:
-    """(name, configurations, varied keys) of a parsed grid; GridError lists every problem found."""
+def expand(raw: dict, source=None, max_configurations: int = MAX_CONFIGURATIONS
+           ) -> tuple[str, list[Configuration], list[str]]:
+    """(name, configurations, varied keys) of a parsed grid; GridError lists every problem found, and refuses
+    a grid of more than `max_configurations` before expanding it."""
     problems: list[str] = []
     for key in raw:
         if key not in TOP_LEVEL:
@@ -396,14 +413,19 @@ def expand(raw: dict, source=None) -> tuple[str, list[Configuration], list[str]]
     seen: set[str] = set()
 
     def check_values(where, entries):
+        # each place is reported (the labels differ); `seen` only keeps the configurations from repeating them
         for key, vals in entries.items():
             for i, v in enumerate(vals if where == "grid" else [vals]):
                 for p in _value_problems_of({**_defaults(), key: v}):
                     label = f"{where}.{key}[{i}]" if where == "grid" else f"{where}.{key}"
-                    if p not in seen:
-                        seen.add(p)
-                        problems.append(f"{label}: {p}")
+                    seen.add(p)
+                    problems.append(f"{label}: {p}")
 
+    size = math.prod(len(v) for v in grid.values()) * bool(grid or not includes) + len(includes)
+    if size > max_configurations:
+        lengths = " x ".join(f"{len(v)} {k}" for k, v in grid.items()) + f" + {len(includes)} included"
+        raise GridError([f"the grid expands to {size:,} configurations ({lengths}), more than the "
+                         f"{max_configurations:,} allowed: split it or raise --max-configurations"] + problems, source)
     check_values("fixed", fixed)
     check_values("grid", grid)
     for i, inc in enumerate(includes):
@@ -465,10 +487,11 @@ def config_name(index: int, varied: dict, width: int = 3) -> str:
     return f"c{index:0{width}d}" + (f"_{slug}" if slug else "")
 
 
-def load_sweep(path) -> Sweep:
-    """Parse, expand and validate a grid file (no compile, no physics, nothing written)."""
+def load_sweep(path, max_configurations: int = MAX_CONFIGURATIONS) -> Sweep:
+    """Parse, expand and validate a grid file (no compile, no physics, nothing written); a grid of more than
+    `max_configurations` is refused before it is expanded."""
     raw, text, fmt = read_grid_file(path)
-    name, configs, varied = expand(raw, path)
+    name, configs, varied = expand(raw, path, max_configurations)
     for c in configs:
         c.splits, c.episodes = runspec.load_episodes(c.args())
     return Sweep(name=name, grid_file=str(path), format=fmt, text=text, raw=raw, configs=configs,

@@ -29,6 +29,9 @@ EPISODES_DIR = Path(
 )
 EASY_MAX_LENGTH = 250.0  # metres; easy iff reference_length <= this (the baseline's split)
 STOP_RANGE = 18.0  # metres; the baseline's stop detector fires below this depth to the target
+# distractors of one episode at most: the evaluator's static object slots (`EvalConfig.max_distractors`); a
+# fifth would be dropped from the flight without a word, so a file holding one is refused
+MAX_DISTRACTORS = 4
 
 INSTRUCTION_TEMPLATE = (
     "There is a target in the {orientation} of uav. "
@@ -130,6 +133,8 @@ class Episode:
         _check_vec(fail, "start_pos", self.start_pos, 3)
         if not math.isfinite(self.start_yaw):
             fail("start_yaw", "is not finite")
+        if len(self.distractors) > MAX_DISTRACTORS:
+            fail("distractors", f"has {len(self.distractors)} objects; at most {MAX_DISTRACTORS}")
         for name, obj in [("target", self.target)] + [
             (f"distractors[{i}]", d) for i, d in enumerate(self.distractors)
         ]:
@@ -338,6 +343,8 @@ def load_episodes(path, check_scenes: bool = True) -> list[Episode]:
             )
         seen[ep.episode_id] = n
         episodes.append(ep)
+    if not episodes:
+        raise EpisodeFormatError(f"{path}: holds no episodes")
     return episodes
 
 
@@ -357,15 +364,16 @@ def split_path(name: str) -> Path:
 
 
 @functools.lru_cache(maxsize=None)
-def _load_split_cached(name: str) -> tuple[Episode, ...]:
-    return tuple(load_episodes(split_path(name)))
+def _load_split_cached(path: Path) -> tuple[Episode, ...]:
+    # keyed by the file, not the split name: pointing EPISODES_DIR elsewhere reads the other files
+    return tuple(load_episodes(path))
 
 
 def load_split(name: str) -> list[Episode]:
     """The committed episodes of split `name` (cached). Unknown names raise KeyError listing valid ones."""
     if name not in SPLITS:
         raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}")
-    return list(_load_split_cached(name))
+    return list(_load_split_cached(split_path(name)))
 
 
 # --------------------------------------------------------------------------------------------------------

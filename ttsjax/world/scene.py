@@ -54,6 +54,10 @@ CATEGORIES = (
     "target",
     "distractor",
 )
+RESERVED_CATEGORIES = ("target", "distractor")    # a map file may not hold them: they mark an episode's objects
+# metres: the largest |coordinate| or size of a geom and of a map's extent. Far beyond any city (the committed
+# maps span < 2 km); it keeps every distance finite in float32 (a size of 1e308 became inf on the device).
+MAX_COORDINATE = 1e5
 CATEGORY_RGBA = {
     "building": (0.62, 0.6, 0.57, 1.0),
     "tree": (0.2, 0.45, 0.15, 1.0),
@@ -145,6 +149,16 @@ class Geoms:
             if not np.all(np.isfinite(arr)):
                 i = int(np.argwhere(~np.isfinite(arr).reshape(g, -1).all(-1))[0, 0])
                 raise SceneFormatError(f"{where}[{i}]: field '{name}' is not finite")
+        for name in ("pos", "size"):
+            far = np.abs(getattr(self, name)) > MAX_COORDINATE
+            if far.any():
+                i = int(np.argmax(far.any(-1)))
+                raise SceneFormatError(f"{where}[{i}]: field '{name}' = {getattr(self, name)[i].tolist()} exceeds "
+                                       f"{MAX_COORDINATE:g} m")
+        off = (self.rgba < 0) | (self.rgba > 1)
+        if off.any():
+            i = int(np.argmax(off.any(-1)))
+            raise SceneFormatError(f"{where}[{i}]: field 'rgba' = {self.rgba[i].tolist()} must be in 0..1")
         bad = ~np.isin(self.type, list(GEOM_NAMES))
         if bad.any():
             i = int(np.argmax(bad))
@@ -177,6 +191,8 @@ class Scene:
     def validate(self, where: str | None = None) -> None:
         where = where or f"scene '{self.name}'"
         x0, y0, x1, y1 = self.extent
+        if max(abs(v) for v in self.extent) > MAX_COORDINATE:
+            raise SceneFormatError(f"{where}: field 'extent' = {list(self.extent)} exceeds {MAX_COORDINATE:g} m")
         if not (x1 > x0 and y1 > y0):
             raise SceneFormatError(f"{where}: field 'extent' = {list(self.extent)} must have xmax > xmin, ymax > ymin")
         self.geoms.validate(f"{where}: geoms")
@@ -223,8 +239,10 @@ class Scene:
             if t not in GEOM_TYPES:
                 raise SceneFormatError(f"{at}: field 'type' = {t!r} is not one of {sorted(GEOM_TYPES)}")
             cat = item.get("category", "misc")
-            if cat not in CATEGORIES:
-                raise SceneFormatError(f"{at}: field 'category' = {cat!r} is not one of {list(CATEGORIES)}")
+            if cat not in CATEGORIES or cat in RESERVED_CATEGORIES:
+                allowed = [c for c in CATEGORIES if c not in RESERVED_CATEGORIES]
+                reserved = " (reserved for an episode's objects)" if cat in RESERVED_CATEGORIES else ""
+                raise SceneFormatError(f"{at}: field 'category' = {cat!r}{reserved} is not one of {allowed}")
             cols["type"].append(GEOM_TYPES[t])
             cols["category"].append(CATEGORIES.index(cat))
             for key, n, default in (("pos", 3, None), ("size", 3, None), ("quat", 4, (1.0, 0, 0, 0)),
