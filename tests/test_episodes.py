@@ -256,3 +256,23 @@ def test_world_modules_stay_small():
 
     sizes = {p.name: len(p.read_text().splitlines()) for p in Path(ttsjax.world.__file__).parent.glob("*.py")}
     assert {n: k for n, k in sizes.items() if k > 500} == {}
+
+
+def test_too_many_distractors_and_an_empty_file_are_refused(tmp_path):
+    from ttsjax.evaluation.settings import EvalConfig
+
+    assert EvalConfig().max_distractors == E.MAX_DISTRACTORS == 4      # the evaluator's slots, one number
+    ep = E.load_split("ci_ts")[0]
+    d = ep.to_dict()
+    d["distractors"] = [d["target"]] * (E.MAX_DISTRACTORS + 1)
+    path = tmp_path / "five.jsonl"
+    path.write_text(json.dumps(d) + "\n")
+    with pytest.raises(E.EpisodeFormatError, match="field 'distractors' has 5 objects; at most 4"):
+        E.load_episodes(path)
+    d["distractors"] = d["distractors"][:E.MAX_DISTRACTORS]
+    path.write_text(json.dumps(d) + "\n")
+    assert len(E.load_episodes(path)[0].distractors) == 4
+    for text in ("", "\n  \n"):
+        path.write_text(text)
+        with pytest.raises(E.EpisodeFormatError, match="five.jsonl: holds no episodes"):
+            E.load_episodes(path)

@@ -121,3 +121,33 @@ def test_every_option_range_is_consistent():
     for o in OPTIONS.values():
         if o.kind == "float" and o.default is not None:
             assert math.isfinite(o.default) and o.problem(o.default, o.name) is None, o.name
+
+
+def test_integer_options_have_ranges_too():
+    """seed is the uint32 range `jax.random.PRNGKey` keeps (2**32 drew the same episodes as 0); the VLM counts
+    and the timeout are positive; decision_time is bounded (1e9 s overflowed mid-run)."""
+    assert runspec.value_problems(RunOptions(seed=2**32 - 1)) == []
+    assert runspec.value_problems(RunOptions(seed=2**32)) == [f"--seed must be in [0, 4294967295], got {2**32}"]
+    assert runspec.value_problems(RunOptions(seed=-1), cli_names=False) == ["seed must be in [0, 4294967295], got -1"]
+    assert runspec.value_problems(RunOptions(timeout=0.0)) == ["--timeout must be positive, got 0.0"]
+    assert runspec.value_problems(RunOptions(max_retries=-1)) == ["--max-retries must be >= 0, got -1"]
+    assert runspec.value_problems(RunOptions(decision_time=60.0)) == []
+    assert runspec.value_problems(RunOptions(decision_time=61.0)) == ["--decision-time must be in (0, 60], got 61.0"]
+    for o in OPTIONS.values():
+        if o.kind in ("int", "posint") and o.default is not None:
+            assert o.problem(o.default, o.name) is None, o.name
+
+
+def test_surrogate_knob_ranges_are_field_metadata_that_the_defaults_meet():
+    from ttsjax.evaluation.options import range_problem
+    from ttsjax.policy import proposers as P
+
+    ranges = P.knob_ranges()
+    assert set(ranges) == set(S.surrogate_fields()) and ranges["p_correct"] == {"low": 0.0, "high": 1.0}
+    defaults = P.SurrogateParams()
+    for name, valid in ranges.items():
+        assert range_problem(float(getattr(defaults, name)), name, **valid) is None, name
+    for name, value in P.REFLECTION_NEUTRAL.items():
+        assert range_problem(value, name, **ranges[name]) is None, name
+    assert range_problem(5.0, "surrogate.p_correct", **ranges["p_correct"]) == (
+        "surrogate.p_correct must be in [0, 1], got 5.0")

@@ -183,3 +183,69 @@ def test_noisy_goal_noise_model():
     est = np.asarray(scoring.noisy_goal(key, target, np.zeros(3), sigma_abs=2.0, sigma_rel=0.1))
     np.testing.assert_allclose(est.std(0), 12.0, rtol=0.05)
     np.testing.assert_allclose(est.mean(0), [100, 0, 0], atol=0.5)
+
+
+def reference_select(cands, pos, goal, depth, valid=None, **kw):
+    """`select`'s documented rule written plainly: the best finite, unmasked candidate by the NumPy total;
+    nothing selectable (N = 0, all masked or non-finite): index -1 and the current position."""
+    ok = [bool(np.all(np.isfinite(c))) and (valid is None or bool(valid[i])) for i, c in enumerate(cands)]
+    if not any(ok):
+        return -1, np.asarray(pos, float)
+    total = reference_score(np.asarray(cands)[ok], pos, goal, depth, **kw)[:, 0]
+    index = int(np.flatnonzero(ok)[int(np.argmax(total))])
+    return index, np.asarray(cands[index], float)
+
+
+CORRIDOR = dict(safety="corridor", cam_pos=np.zeros((5, 3)), cam_mat=np.tile(np.eye(3), (5, 1, 1)), fovy=90.0)
+
+
+@pytest.mark.parametrize("safety", ["paper", "corridor"])
+@pytest.mark.parametrize("case, n, depth_shape", [("N = 0", 0, (5, 8, 8)), ("K = 0", 2, (0, 8, 8)),
+                                                  ("H = W = 0", 2, (5, 0, 0))])
+def test_empty_candidates_or_views_keep_the_docstrings_promise(safety, case, n, depth_shape):
+    """Was a ZeroDivisionError (corridor) and an argmax of nothing (select with N = 0)."""
+    kw = dict(CORRIDOR) if safety == "corridor" else {"safety": "paper"}
+    if depth_shape[0] == 0 and safety == "corridor":
+        kw.update(cam_pos=np.zeros((0, 3)), cam_mat=np.zeros((0, 3, 3)))
+    cands = np.tile(np.array([[5.0, 1.0, 0.0]]), (n, 1))
+    pos, goal, depth = np.zeros(3), np.array([20.0, 0, 0]), np.full(depth_shape, 7.0)
+    select = jax.jit(lambda c, p, g, d: scoring.select(c, p, g, d, **kw))
+    sel = select(cands, pos, goal, depth)
+    assert sel.scores.total.shape == (n,)
+    if n == 0:
+        assert int(sel.index) == -1
+        np.testing.assert_array_equal(sel.waypoint, pos)
+    else:                                              # no pixels at all: d = max_depth
+        np.testing.assert_array_equal(sel.scores.clearance, [100.0] * n)
+        assert int(sel.index) == 0 and np.isfinite(sel.scores.total).all()
+    batched = scoring.select(np.zeros((4, n, 3)), np.zeros((4, 3)), np.ones((4, 3)), np.ones((4,) + depth_shape),
+                             **kw)
+    assert batched.index.shape == (4,) and batched.waypoint.shape == (4, 3)
+
+
+def test_a_nan_roi_is_no_clearance_not_the_safest():
+    depth = np.full((5, 8, 8), 30.0)
+    cands = np.array([[5.0, 0, 0]])
+    d = jax.jit(lambda r: scoring.score(cands, np.zeros(3), np.ones(3), depth, roi=r).clearance)
+    assert float(d(jnp.float32(np.nan))[0]) == 0.0
+    assert float(d(jnp.float32(0.5))[0]) == 30.0
+    per_row = scoring.paper_clearance(jnp.asarray(np.stack([depth, depth])), jnp.array([np.nan, 0.5]))
+    np.testing.assert_array_equal(per_row, [0.0, 30.0])     # a traced roi per batch row
+
+
+def test_nothing_selectable_stays_in_place_like_the_numpy_reference():
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(1, 100, (5, 16, 16))
+    pos, goal = np.array([1.0, 2.0, 3.0]), np.array([40.0, 5.0, 3.0])
+    cands = pos + rng.normal(0, 8, (4, 3))
+    select = jax.jit(lambda c, v: scoring.select(c, pos, goal, depth, valid=v))
+    all_nan = np.full((4, 3), np.nan)
+    some_nan = cands.copy()
+    some_nan[[0, 2]] = np.nan
+    for c, valid in [(all_nan, np.ones(4, bool)), (cands, np.zeros(4, bool)), (some_nan, np.array([1, 1, 0, 1], bool)),
+                     (cands, np.array([0, 1, 1, 0], bool)), (cands, np.ones(4, bool))]:
+        sel = select(c, valid)
+        index, waypoint = reference_select(c, pos, goal, depth, valid)
+        assert int(sel.index) == index
+        np.testing.assert_allclose(sel.waypoint, waypoint, rtol=1e-6)
+        assert np.isfinite(sel.waypoint).all()

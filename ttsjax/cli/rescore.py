@@ -6,7 +6,12 @@ import argparse
 import json
 from pathlib import Path
 
-from ttsjax.cli.common import CliError, setup_jax, weights
+from ttsjax.cli.common import CliError, add_option_arguments, setup_jax
+from ttsjax.evaluation.options import OPTIONS
+from ttsjax.evaluation.runspec import value_problems
+
+# the score settings a replay can change: `ttsjax run`'s own options (flags, defaults and ranges)
+RESCORE_OPTIONS = ("weights", "alpha", "roi", "safety", "goal_mode")
 
 
 def add_rescore_parser(sub) -> argparse.ArgumentParser:
@@ -14,11 +19,7 @@ def add_rescore_parser(sub) -> argparse.ArgumentParser:
                        "(no physics, no VLM) and report how often the choice changes",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("run_dir", help="a results folder written by `ttsjax run`")
-    p.add_argument("--weights", type=weights, default=[0.5, 0.3, 0.2])
-    p.add_argument("--alpha", type=float, default=10.0)
-    p.add_argument("--roi", type=float, default=0.5)
-    p.add_argument("--safety", default="paper", help="paper, corridor, geometric")
-    p.add_argument("--goal-mode", default="oracle", help="oracle, bearing, estimate is not replayable")
+    add_option_arguments(p, [OPTIONS[k] for k in RESCORE_OPTIONS])
     p.add_argument("--out", default=None, help="also write the summary as JSON here")
     p.set_defaults(func=cmd_rescore)
     return p
@@ -29,6 +30,9 @@ def cmd_rescore(args) -> int:
     from ttsjax.evaluation import rescore
     from ttsjax.policy import scoring
 
+    problems = value_problems(args)     # the run's range checks, on the options a rescore has
+    if problems:
+        raise CliError(problems[0])
     if args.safety not in scoring.SAFETY_MODES:
         raise CliError(f"unknown safety mode {args.safety!r}; valid: {scoring.SAFETY_MODES}")
     if args.goal_mode not in ("oracle", "bearing"):
