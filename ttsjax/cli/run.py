@@ -67,21 +67,18 @@ def cmd_run(args) -> int:
     params = runspec.eval_params(ev, args)
     run_config = runspec.run_config(args, splits, eps, config, ev, host, params, out)
     if args.vlm == "openai":
-        from ttsjax.policy.vlm.proposer import estimate_cost
+        from ttsjax.policy.vlm.proposer import cost_line
 
-        typical = estimate_cost(len(eps), args.par, args.ser, mean_decisions=20)
-        worst = estimate_cost(len(eps), args.par, args.ser, mean_decisions=args.max_decisions)
-        print(f"estimated cost: {len(eps)} episodes x ~20 decisions (the surrogate's mean; at most "
-              f"{args.max_decisions}): ~{typical['requests']:,.0f} requests, ~{typical['tokens']:,.0f} tokens "
-              f"(at most {worst['requests']:,.0f} requests, {worst['tokens']:,.0f} tokens)", file=sys.stderr)
+        print(cost_line(len(eps), args.par, args.ser, args.max_decisions), file=sys.stderr)
     progress = Progress(len(eps), not args.quiet)
     from ttsjax.evaluation.results import ConfigMismatchError
+    from ttsjax.policy.vlm.store import ReplayMissing
 
     try:
         records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
                                                resume=args.resume, overwrite=args.overwrite, seed=args.seed,
                                                progress=progress, evaluator=ev)
-    except (ConfigMismatchError, FileExistsError) as e:
+    except (ConfigMismatchError, FileExistsError, ReplayMissing) as e:
         progress.close()
         raise CliError(str(e)) from None
     except KeyboardInterrupt:

@@ -127,14 +127,15 @@ class RunOptions:
                         group="vlm")
     model: str | None = opt("str", None, "host", "model name as the server knows it", group="vlm")
     api_key_env: str = opt("str", "OPENAI_API_KEY", "host", "environment variable holding the API key", group="vlm")
-    max_concurrency: int = opt("int", 8, "host", "HTTP requests in flight at most", group="vlm")
-    timeout: float = opt("float", 60.0, "host", "socket timeout per request, seconds", group="vlm")
+    max_concurrency: int = opt("posint", 8, "host", "HTTP requests in flight at most", group="vlm")
+    timeout: float = opt("float", 60.0, "host", "deadline of each request attempt (connect, headers and the "
+                         "whole reply), seconds", group="vlm", **POSITIVE)
     max_retries: int = opt("int", 4, "host", "retries on 429/5xx/timeouts/connection errors", group="vlm")
-    temperature: float = opt("float", 0.7, "host", group="vlm")
-    max_tokens: int = opt("int", 256, "host", "completion tokens per reply at most", group="vlm")
+    temperature: float = opt("float", 0.7, "host", group="vlm", low=0.0)
+    max_tokens: int = opt("posint", 256, "host", "completion tokens per reply at most", group="vlm")
     image_source: str = opt("str", "auto", "host", "rgb (MuJoCo renderer, needs GL), depth (grayscale depth "
                             "views), auto", choices=("auto", "rgb", "depth"), group="vlm")
-    image_size: int = opt("int", 256, "host", "rendered view size, pixels (square)", group="vlm")
+    image_size: int = opt("posint", 256, "host", "rendered view size, pixels (square)", group="vlm")
     record: str | None = opt("str", None, "host", "append every call and reply to this JSONL(.gz) (default with "
                              "--vlm openai: <run folder>/vlm_calls.jsonl.gz)", group="vlm")
     replay: str | None = opt("str", None, "host", "record to answer from (--vlm replay)", group="vlm")

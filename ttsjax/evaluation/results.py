@@ -364,7 +364,7 @@ class RunWriter:
             p.unlink()
             (self.out_dir / "decisions" / p.name).unlink(missing_ok=True)
         result = M.compute_metrics(records_from_table(eps), **self._metric_args)
-        write_json(self.out_dir / "metrics.json", result)
+        write_json(self.out_dir / "metrics.json", {**merged_sections(self.out_dir), **result})
         return result
 
     def finalize(self) -> dict:
@@ -377,6 +377,27 @@ class RunWriter:
         if exc_type is None:  # on Ctrl-C / errors the committed parts stay; --resume picks them up
             self.finalize()
         return False
+
+
+# ---- sections of metrics.json that other layers merge in (the real-VLM counts: evaluation.runspec.close_host)
+
+MERGED_SECTIONS = ("vlm",)
+
+
+def merged_sections(out_dir) -> dict:
+    """The MERGED_SECTIONS present in `out_dir`/metrics.json (kept when consolidate rewrites it)."""
+    path = Path(out_dir) / "metrics.json"
+    old = json.loads(path.read_text()) if path.exists() else {}
+    return {k: old[k] for k in MERGED_SECTIONS if k in old}
+
+
+def merge_metrics_section(out_dir, name: str, section) -> None:
+    """Sets metrics.json[name] = section (name one of MERGED_SECTIONS) atomically; no metrics.json: nothing."""
+    if name not in MERGED_SECTIONS:
+        raise ValueError(f"{name!r} is not a merged section of metrics.json; valid: {list(MERGED_SECTIONS)}")
+    path = Path(out_dir) / "metrics.json"
+    if path.exists():
+        write_json(path, {**json.loads(path.read_text()), name: section})
 
 
 def metrics_from_disk(out_dir, **kwargs) -> dict:

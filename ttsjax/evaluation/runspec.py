@@ -130,11 +130,28 @@ def run_config(args, splits, eps, config, ev, host, params, out, command: str = 
 
 
 def close_host(host, out) -> None:
-    """Write a host proposer's statistics next to its results and close it."""
+    """Close a host proposer and write its counts next to its results.
+
+    `host.run_summary(ids)` (the run's counts, computed from its call record for the episodes in the results:
+    every session of the run, `ttsjax.policy.vlm.tally`) goes to metrics.json's "vlm" section and, with this
+    session's `host.stats()` (its parse counters and HTTP statistics), to vlm_stats.json. A session that
+    answered no call (a run refused for an existing folder or another config, a resume with nothing left)
+    writes nothing: what the earlier sessions wrote stays."""
     if host is None:
         return
-    if hasattr(host, "stats"):
-        Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / "vlm_stats.json").write_text(json.dumps(host.stats(), indent=1, default=str))
+    session = host.stats() if hasattr(host, "stats") else None
     if hasattr(host, "close"):
-        host.close()
+        host.close()  # first: the record's last gzip member is then complete when it is read back
+    if session is None or not getattr(host, "calls_answered", 1):
+        return
+    from ttsjax.evaluation import results
+
+    out = Path(out)
+    summary = None
+    if hasattr(host, "run_summary"):
+        eps, _, _ = results.read_run(out)
+        summary = host.run_summary(set(eps.column("episode_id").to_pylist()) if eps is not None else set())
+    if summary is not None:
+        results.merge_metrics_section(out, "vlm", summary)
+    out.mkdir(parents=True, exist_ok=True)
+    results.write_json(out / "vlm_stats.json", results.jsonable({**session, "run": summary}))

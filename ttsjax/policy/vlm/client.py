@@ -7,8 +7,10 @@ sampled replies, with at most `max_concurrency` HTTP requests in flight. Per ser
   - whether structured output works: a 400/422 to a request with `response_format` (JSON schema of the
     waypoint) switches to plain text (the parser's regex fallbacks then do the work).
 Retries: 429, 5xx, timeouts and connection errors are retried `max_retries` times with exponential backoff
-(`backoff * 2**attempt`, capped at `backoff_max`, honouring Retry-After up to the cap). `timeout` is the
-socket timeout of each connect/read, seconds.
+(`backoff * 2**attempt`, capped at `backoff_max`, honouring Retry-After up to the cap). `timeout` (seconds)
+is a total deadline per attempt: connect, sending, the status line, the headers and the whole body must be
+done within it. A watchdog shuts the socket down at the deadline, so a server that trickles its reply a byte
+at a time (each read well inside any per-read timeout) is cut there and the attempt is a timeout.
 Connections: each thread keeps one keep-alive HTTP/1.1 connection to the server (a client talks to one host),
 so a run's thousands of requests do not each pay a TCP (and TLS) handshake; a connection the server closed
 while idle is reopened transparently (see `_exchange`).
@@ -17,9 +19,14 @@ Failure policy: a request still failing after its retries with a connection erro
 cleanly and `--resume` continues). Other failures (timeouts, 429 after retries, other 4xx) are returned as a
 `Completion` with `error` set, counted by the caller and replaced by a fallback, unless `max_consecutive_failures`
 requests in a row failed, which also raises `ProposerUnavailable`.
-Tokens: `usage.prompt_tokens` + `usage.completion_tokens` of each HTTP response. A response with n choices
-(vLLM counts the prompt once, sums completions) is split evenly over its choices (integer split, remainder to
-the first ones), so the per-candidate numbers sum exactly to what the server reported.
+Responses and tokens: the body, its texts and its `usage` are read by `parse.read_body`,
+`parse.response_texts` and `parse.parse_usage` (validated there, in one place: a malformed body is a counted
+`request_failed` call; a missing or malformed usage counts 0 tokens and sets `usage_missing` /
+`usage_malformed`). `prompt_tokens + completion_tokens` of a response with k >= 1 choices (vLLM counts the
+prompt once, sums completions) is split evenly over its k candidates (integer split, remainder to the first
+ones); a response with no choices (`choices: []`) still spent its tokens: they are split over the call's n
+candidates, whose texts are then "" (parsed as "empty"). So the per-candidate numbers always sum exactly to
+what the server reported.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ import time
 import urllib.parse
 
 from ttsjax.policy.proposers import ProposerUnavailable
+from ttsjax.policy.vlm import parse
 
 WAYPOINT_SCHEMA = {
     "type": "json_schema",
@@ -73,6 +81,7 @@ class Completion:
     completion_tokens: int = 0
     error: str | None = None
     usage_missing: bool = False
+    usage_malformed: bool = False
     responses: list = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -153,31 +162,53 @@ class ChatClient:
                 self._conns.discard(conn)
             conn.close()
 
-    def _exchange(self, data: bytes, headers: dict) -> tuple[int, str, str | None]:
-        """(status, body text, Retry-After header) of one POST over this thread's connection.
+    @staticmethod
+    def _cut(conn, fired: threading.Event) -> None:
+        """The watchdog: end a connection whose attempt ran past its deadline (its blocked read returns)."""
+        fired.set()
+        sock = conn.sock
+        if sock is not None:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+            except OSError:  # already closed
+                pass
+
+    def _exchange(self, data: bytes, headers: dict) -> tuple[int, bytes, str | None]:
+        """(status, body bytes, Retry-After header) of one POST over this thread's connection, all within
+        `timeout` seconds (else TimeoutError).
 
         A reused connection that the server closed while it sat idle (keep-alive timeout, restart) fails before
         any reply arrives; the request is then sent once more on a fresh connection, without counting as a
-        retry: it never reached the server. Any other failure drops the connection (its state is unknown) and
-        propagates to the retry policy of `_post_retrying`."""
+        retry: it never reached the server (the deadline still runs from the first try). Any other failure
+        drops the connection (its state is unknown) and propagates to the retry policy of `_post_retrying`."""
+        deadline = time.monotonic() + self.timeout
         while True:
             conn, reused = self._connection()
+            left = deadline - time.monotonic()
+            fired = threading.Event()
+            watchdog = threading.Timer(max(left, 0.0), self._cut, (conn, fired))
+            watchdog.daemon = True
+            conn.timeout = max(left, 1e-3)  # bounds connect (the socket is made there) and each read
+            if conn.sock is not None:
+                conn.sock.settimeout(conn.timeout)
+            watchdog.start()
             try:
                 conn.request("POST", self.path, body=data, headers=headers)
                 resp = conn.getresponse()
-                text = resp.read().decode("utf-8", "replace")
-            except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError,
-                    ConnectionAbortedError):
+                body = resp.read()
+            except BaseException as e:
+                watchdog.cancel()
                 self._drop_connection()
-                if reused:
+                if isinstance(e, Exception) and (fired.is_set() or isinstance(e, (TimeoutError, socket.timeout))):
+                    raise TimeoutError(f"no complete reply within the {self.timeout:g} s deadline") from None
+                if reused and isinstance(e, (http.client.RemoteDisconnected, ConnectionResetError,
+                                             BrokenPipeError, ConnectionAbortedError)):
                     continue
                 raise
-            except BaseException:
+            watchdog.cancel()
+            if resp.will_close or fired.is_set():  # the server ends it after this reply / the watchdog cut it
                 self._drop_connection()
-                raise
-            if resp.will_close:  # "Connection: close" or HTTP/1.0: the server ends it after this reply
-                self._drop_connection()
-            return resp.status, text, resp.getheader("Retry-After")
+            return resp.status, body, resp.getheader("Retry-After")
 
     def _post(self, body: dict) -> dict:
         headers = {"Content-Type": "application/json"}
@@ -187,20 +218,17 @@ class ChatClient:
         with self._http:
             with self._lock:
                 self.stats["http_requests"] += 1
-            status, text, ra = self._exchange(data, headers)
+            status, body, ra = self._exchange(data, headers)
             if status != 200:
                 try:
                     ra = float(ra) if ra is not None else None
                 except ValueError:
                     ra = None
-                raise _HTTPError(status, text, ra)
+                raise _HTTPError(status, body.decode("utf-8", "replace"), ra)
         try:
-            out = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise _HTTPError(200, f"response is not JSON ({e}): {text[:200]}") from None
-        if not isinstance(out, dict) or not isinstance(out.get("choices"), list):
-            raise _HTTPError(200, f"response has no 'choices' list: {text[:200]}")
-        return out
+            return parse.read_body(body)
+        except parse.MalformedResponse as e:
+            raise _HTTPError(200, str(e)) from None
 
     def _post_retrying(self, body: dict) -> dict:
         """POST with retries; raises _HTTPError (final status) or OSError/TimeoutError (final transport error)."""
@@ -290,22 +318,7 @@ class ChatClient:
                                       f"{type(e).__name__}: {e}") from e
         with self._lock:
             self._consecutive_failures = 0
-        texts, tokens, p_tot, c_tot, missing = [], [], 0, 0, False
-        for out in responses:
-            choices = out["choices"]
-            usage = out.get("usage") or {}
-            p, c = usage.get("prompt_tokens"), usage.get("completion_tokens")
-            if not isinstance(p, int) or not isinstance(c, int):
-                missing, p, c = True, int(p or 0), int(c or 0)
-            p_tot, c_tot = p_tot + p, c_tot + c
-            tokens += split_tokens(p + c, len(choices))
-            for ch in choices:
-                msg = ch.get("message") or {} if isinstance(ch, dict) else {}
-                content = msg.get("content") if isinstance(msg, dict) else None
-                texts.append(content if isinstance(content, str) else "")
-        texts, tokens = (texts + [""] * n)[:n], (tokens + [0] * n)[:n]
-        return Completion(texts=texts, tokens=tokens, prompt_tokens=p_tot, completion_tokens=c_tot,
-                          usage_missing=missing, responses=responses)
+        return completion_of(responses, n)
 
     def _failed(self, n: int, why: str) -> Completion:
         with self._lock:
@@ -329,6 +342,28 @@ class ChatClient:
             conns, self._conns = list(self._conns), set()
         for conn in conns:
             conn.close()
+
+
+def completion_of(responses: list, n: int) -> Completion:
+    """The Completion of a call's raw responses (JSON objects with a `choices` list) for n candidates: texts
+    and tokens as in the module docstring, usage validated by `parse.parse_usage`."""
+    texts, tokens, spare, p_tot, c_tot, statuses = [], [], 0, 0, 0, set()
+    for out in responses:
+        usage = parse.parse_usage(out.get("usage"))
+        statuses.add(usage.status)
+        p_tot, c_tot = p_tot + usage.prompt, c_tot + usage.completion
+        got = parse.response_texts(out)
+        if got:
+            texts += got
+            tokens += split_tokens(usage.total, len(got))
+        else:  # no choices: the tokens were still spent
+            spare += usage.total
+    spare += sum(tokens[n:])  # choices beyond the n asked for: their tokens were spent too
+    texts, tokens = (texts + [""] * n)[:n], (tokens + [0] * n)[:n]
+    tokens = [t + s for t, s in zip(tokens, split_tokens(spare, n), strict=True)]
+    return Completion(texts=texts, tokens=tokens, prompt_tokens=p_tot, completion_tokens=c_tot,
+                      usage_missing="missing" in statuses, usage_malformed="malformed" in statuses,
+                      responses=responses)
 
 
 class _UseSeeds(Exception):

@@ -24,11 +24,13 @@ def host_proposer(options, run_dir=None):
         return ReplayProposer(options.replay, match=options.replay_match)
     if not options.model:
         raise ValueError("--vlm openai needs --model (the model name the server serves)")
-    record = options.record
+    record, fresh = options.record, False
     if record is None and run_dir is not None:
-        record = Path(run_dir) / "vlm_calls.jsonl.gz"
+        # the run's own record: --overwrite replaces the run, so its record too (an explicit --record is kept)
+        record, fresh = Path(run_dir) / "vlm_calls.jsonl.gz", bool(getattr(options, "overwrite", False))
     return OpenAIProposer(options.base_url, options.model, api_key_env=options.api_key_env,
                           max_concurrency=options.max_concurrency, timeout=options.timeout,
                           max_retries=options.max_retries, temperature=options.temperature,
-                          max_tokens=options.max_tokens, record=record, image_source=options.image_source,
+                          max_tokens=options.max_tokens, record=record,
+                          fresh_record=fresh, image_source=options.image_source,
                           image_size=options.image_size, safety_notice=notice, seed=seed)

@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import warnings
 import weakref
+from pathlib import Path
 
 import numpy as np
 
-from ttsjax.policy.vlm import parse, prompts, store
+from ttsjax.policy.vlm import parse, prompts, store, tally
 from ttsjax.policy.vlm.client import Call, ChatClient, Completion
 from ttsjax.sim import frames, render
 from ttsjax.sim.assistant import HINTS
@@ -58,6 +60,7 @@ class _VLMProposer:
         self.image_size, self.safety_notice, self.history, self.seed, self.cap = (
             int(image_size), bool(safety_notice), int(history), int(seed), float(cap))
         self.counters = parse.Counters()
+        self.calls_answered = 0  # logical calls answered in this session (0: it changed nothing)
         self._episodes = {e.episode_id: e for e in (episodes or [])}
         self._loaded_splits: set[str] = set()
         self._positions: dict[str, dict[int, np.ndarray]] = {}
@@ -120,6 +123,18 @@ class _VLMProposer:
     def _answer(self, calls: list) -> list:
         raise NotImplementedError
 
+    def record_path(self):
+        """The call record that holds this run's replies (None: none is kept)."""
+        return None
+
+    def run_summary(self, episode_ids=None) -> dict | None:
+        """The run's counts from its call record (`tally.summarize_file`), over `episode_ids`; None when no
+        record is kept or none exists yet."""
+        path = self.record_path()
+        if path is None or not Path(path).exists():
+            return None
+        return tally.summarize_file(path, episode_ids)
+
     # ---- the HostProposer protocol ----------------------------------------------------------------------
     def _active(self, obs):
         return [b for b, eid in enumerate(obs["episode_id"]) if eid]
@@ -145,7 +160,9 @@ class _VLMProposer:
             calls.append(Call(self._first_messages(obs, b), n=n, seed=self.request_seed(eid, step, 0, 0),
                               meta={"episode_id": eid, "step": step, "phase": "propose", "round": 0, "slot": b,
                                     "index": 0}))
-        for b, comp in zip(active, self._answer(calls), strict=True):
+        answers = self._answer(calls)
+        self.calls_answered += len(calls)
+        for b, comp in zip(active, answers, strict=True):
             yaw = float(obs["yaw"][b])
             for i in range(n):
                 xyz = self._read(comp, i, "propose")
@@ -172,7 +189,9 @@ class _VLMProposer:
                                   meta={"episode_id": eid, "step": step, "phase": "refine", "round": int(round_index),
                                         "slot": b, "index": i}))
                 where.append((b, i))
-        for (b, i), comp in zip(where, self._answer(calls), strict=True):
+        answers = self._answer(calls)
+        self.calls_answered += len(calls)
+        for (b, i), comp in zip(where, answers, strict=True):
             xyz = self._read(comp, 0, "refine")
             if xyz is not None:
                 out[b, i] = frames.instruction_to_world(xyz, pos[b], float(obs["yaw"][b]))
@@ -191,7 +210,8 @@ class _VLMProposer:
 class OpenAIProposer(_VLMProposer):
     """A VLM behind an OpenAI-compatible `/v1/chat/completions` (vLLM, SGLang, Ollama, llama.cpp, OpenAI).
 
-    `record`: a path (".jsonl" or ".jsonl.gz") where every call and reply is appended (`ttsjax.policy.vlm.store`).
+    `record`: a path (".jsonl" or ".jsonl.gz") where every call and reply is appended (`ttsjax.policy.vlm.store`;
+    an existing record is repaired and continued, or replaced with `fresh_record=True`).
     Client options (`api_key_env`, `timeout`, `max_retries`, `backoff`, `max_concurrency`, `temperature`,
     `max_tokens`, `use_n`, `structured`) go to `ChatClient`; the rest to the shared base (`image_source`,
     `image_size`, `safety_notice`, `history`, `seed`, `cap`, `episodes`)."""
@@ -199,7 +219,8 @@ class OpenAIProposer(_VLMProposer):
     def __init__(self, base_url: str, model: str, *, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
                  max_retries: int = 4, backoff: float = 0.5, backoff_max: float = 8.0, max_concurrency: int = 8,
                  temperature: float = 0.7, max_tokens: int = 256, use_n: bool | None = None,
-                 structured: bool | None = None, max_consecutive_failures: int = 16, record=None, **kwargs):
+                 structured: bool | None = None, max_consecutive_failures: int = 16, record=None,
+                 fresh_record: bool = False, **kwargs):
         self.client = ChatClient(base_url, model, api_key_env=api_key_env, timeout=timeout,
                                  max_retries=max_retries, backoff=backoff, backoff_max=backoff_max,
                                  max_concurrency=max_concurrency, temperature=temperature, max_tokens=max_tokens,
@@ -207,7 +228,11 @@ class OpenAIProposer(_VLMProposer):
                                  max_consecutive_failures=max_consecutive_failures)
         kwargs.setdefault("name", "vlm:" + model)
         super().__init__(model, self.client.params(), **kwargs)
-        self.writer = store.RecordWriter(record, {**self.settings(), "base_url": base_url}) if record else None
+        self.writer = store.RecordWriter(record, {**self.settings(), "base_url": base_url},
+                                         fresh=fresh_record) if record else None
+
+    def record_path(self):
+        return None if self.writer is None else self.writer.path
 
     def _answer(self, calls: list) -> list:
         comps = self.client.complete_many(calls)
@@ -240,9 +265,14 @@ class ReplayProposer(_VLMProposer):
     def __init__(self, path, *, match: str = "request", episodes=None, name: str | None = None):
         if match not in ("request", "call"):
             raise ValueError(f"match {match!r}; valid: ['request', 'call']")
-        header, self.records = store.read_records(path)
+        rec = store.read_record(path)
+        header, self.records, self.dropped = rec.header, rec.calls, rec.dropped
         if header is None:
-            raise ValueError(f"VLM record {path} has no header line")
+            raise ValueError(f"VLM record {path} has no readable header line"
+                             + (f" ({'; '.join(rec.dropped[:3])})" if rec.dropped else ""))
+        if rec.dropped:  # a damaged tail: the replay goes on, and stops at the first call it lacks
+            warnings.warn(f"VLM record {path} is damaged; replaying what could be read: {'; '.join(rec.dropped)}",
+                          stacklevel=2)
         self.path, self.match = path, match
         self.by_call = {self._call_id(r["meta"]): r for r in self.records.values()}
         source = "none" if match == "call" else header["image_source"]
@@ -253,6 +283,9 @@ class ReplayProposer(_VLMProposer):
                          image_size=header["image_size"], safety_notice=header["safety_notice"],
                          history=header["history"], seed=header["seed"], cap=header.get("cap", parse.CAP),
                          episodes=episodes, name=name or "replay:" + header["model"])
+
+    def record_path(self):
+        return self.path
 
     @staticmethod
     def _call_id(meta: dict) -> tuple:
@@ -291,3 +324,18 @@ def estimate_cost(n_episodes: int, par: int, ser: int, mean_decisions: float, to
     tokens = calls * float(tokens_per_call)
     return {"decisions": decisions, "calls": calls, "requests": requests, "tokens": tokens,
             "tokens_per_episode": tokens / max(n_episodes, 1)}
+
+
+TYPICAL_DECISIONS = 20  # the surrogate's mean decisions per episode: what a run typically needs
+
+
+def cost_line(n_episodes: int, par: int, ser: int, max_decisions: int) -> str:
+    """The run's cost line: typical (TYPICAL_DECISIONS per episode, or max_decisions when that is fewer) and
+    at most (max_decisions per episode), so "at most" is never below the typical figure."""
+    typical_decisions = min(TYPICAL_DECISIONS, max_decisions)
+    typical = estimate_cost(n_episodes, par, ser, mean_decisions=typical_decisions)
+    worst = estimate_cost(n_episodes, par, ser, mean_decisions=max_decisions)
+    why = "the surrogate's mean" if typical_decisions == TYPICAL_DECISIONS else "--max-decisions"
+    return (f"estimated cost: {n_episodes} episodes x ~{typical_decisions} decisions ({why}; at most "
+            f"{max_decisions}): ~{typical['requests']:,.0f} requests, ~{typical['tokens']:,.0f} tokens "
+            f"(at most {worst['requests']:,.0f} requests, {worst['tokens']:,.0f} tokens)")
