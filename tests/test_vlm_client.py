@@ -206,3 +206,90 @@ def test_counters():
     for reason, phase in [("ok", "propose"), ("no_waypoint", "propose"), ("out_of_range", "refine")]:
         c.add(reason, phase)
     assert c.failures() == 2 and c.as_dict()["refine.out_of_range"] == 1
+
+
+# ---- issue 12: a total deadline per attempt; usage values validated ------------------------------------------
+
+def test_trickling_reply_is_cut_at_the_deadline():
+    """A server sending one byte every 0.05 s (a reply of ~300 bytes: ~15 s) must not keep an attempt alive
+    past `timeout`: a per-read socket timeout never fires on it (the old client waited for the whole reply)."""
+    with ScriptedServer(trickle=0.05) as s:
+        out = _client(s, timeout=0.5, max_retries=0).complete(Call(MSG, n=1, seed=0))
+        assert out.error is not None and out.error.startswith("timeout"), out
+        assert "deadline" in out.error
+        for _ in range(100):  # the server thread notices the hang-up at its next byte (bounded wait)
+            if s.cut_off:
+                break
+            time.sleep(0.05)
+        assert s.cut_off == 1
+
+
+def test_deadline_leaves_fast_replies_and_the_connection_alone():
+    with ScriptedServer() as s:
+        c = _client(s, timeout=0.5)
+        outs = [c.complete(Call(MSG, n=1, seed=i)) for i in range(3)]
+        time.sleep(0.6)  # past the first attempts' deadlines: their watchdogs were cancelled
+        outs.append(c.complete(Call(MSG, n=1, seed=3)))
+        assert all(o.error is None for o in outs) and s.connections == 1
+
+
+def _usage_server(usage, choices=None):
+    def response(body, count):
+        ch = [{"index": 0, "message": {"content": '{"x": 1, "y": 0, "z": 0}'}}] if choices is None else choices
+        return {"choices": ch, **({} if usage is ... else {"usage": usage})}
+    return ScriptedServer(response=response)
+
+
+@pytest.mark.parametrize("usage", [
+    {"prompt_tokens": "lots", "completion_tokens": 5},      # was: ValueError
+    [1, 2],                                                 # was: AttributeError
+    {"prompt_tokens": -100, "completion_tokens": 5},        # was: recorded as -100
+    {"prompt_tokens": 2 ** 40 + 180, "completion_tokens": 0},  # was: 2**40 + 180, 180 after the int32 sums
+    {"prompt_tokens": 1.5, "completion_tokens": 5},
+    {"prompt_tokens": True, "completion_tokens": 5},
+    {"prompt_tokens": 7},
+    "none",
+])
+def test_malformed_usage_counts_zero_tokens_and_is_flagged(usage):
+    with _usage_server(usage) as s:
+        out = _client(s).complete(Call(MSG, n=1, seed=0))
+    assert out.error is None and out.texts == ['{"x": 1, "y": 0, "z": 0}']
+    assert out.tokens == [0] and out.prompt_tokens == 0 and out.completion_tokens == 0
+    assert out.usage_malformed and not out.usage_missing
+
+
+@pytest.mark.parametrize("usage", [..., None, {}, {"total_tokens": 9}])
+def test_missing_usage_counts_zero_tokens(usage):
+    with _usage_server(usage) as s:
+        out = _client(s).complete(Call(MSG, n=1, seed=0))
+    assert out.error is None and out.tokens == [0] and out.usage_missing and not out.usage_malformed
+
+
+def test_empty_choices_still_count_their_tokens():
+    """`choices: []` with tokens in `usage`: the tokens were spent (the old client recorded 0); the reply is
+    "" and so parsed as "empty" (a counted fallback)."""
+    with _usage_server({"prompt_tokens": 90, "completion_tokens": 3}, choices=[]) as s:
+        out = _client(s).complete(Call(MSG, n=1, seed=0))
+    assert out.error is None and out.texts == [""] and out.tokens == [93]
+    assert out.prompt_tokens == 90 and parse.parse_waypoint(out.texts[0]).reason == "empty"
+
+
+def test_valid_usage_counts_and_integral_floats():
+    with _usage_server({"prompt_tokens": 100.0, "completion_tokens": 20}) as s:
+        out = _client(s).complete(Call(MSG, n=1, seed=0))
+    assert out.tokens == [120] and not (out.usage_missing or out.usage_malformed)
+
+
+@pytest.mark.parametrize("body", [b"not json", b"\xff\xfe\x00garbage", b"[1, 2]", b'{"choices": {}}',
+                                  b"[" * 100_000])
+def test_malformed_body_is_a_counted_failure(body):
+    with ScriptedServer(response=lambda b, k: body) as s:
+        out = _client(s, max_retries=0).complete(Call(MSG, n=2, seed=0))
+    assert out.error.startswith("http_200") and out.texts == ["", ""] and out.tokens == [0, 0]
+
+
+def test_long_digit_runs_parse_in_linear_time():
+    """The number pattern was ambiguous (`\\d+\\.?\\d*`): a 4 kB reply of two digit runs took ~480 s on the old
+    parser (measured; the test would hang there). Now each pattern matches in one pass."""
+    assert parse.parse_waypoint("[" + "1" * 2000 + "," + "2" * 2000).reason == "no_waypoint"
+    assert parse.parse_waypoint("x: " + "1" * 3000 + ", y: 1, z: 1").reason == "non_finite"  # inf as a float

@@ -211,3 +211,100 @@ def test_cli_args(tmp_path):
     assert isinstance(host_proposer(args), ReplayProposer)
     with pytest.raises(ValueError, match="--vlm openai needs --model"):   # a settings error, no longer SystemExit
         host_proposer(p.parse_args(["--vlm", "openai"]))
+
+
+# ---- issue 12: a record that survives kills; the cost line ---------------------------------------------------
+
+def _calls(writer, keys):
+    for k in keys:
+        writer.add(k, {"episode_id": "ts-1", "step": 0, "phase": "propose", "round": 0, "index": 0},
+                   {"n": 1}, {"texts": ['{"x": 1, "y": 0, "z": 0}'], "tokens": [5], "error": None})
+
+
+def _killed(path, keys, cut=0):
+    """A writer session killed -9 after writing `keys`: no gzip trailer, `cut` bytes of its tail lost."""
+    w = store.RecordWriter(path, {"model": "m"})
+    _calls(w, keys)
+    raw = path.read_bytes()  # flushed (sync flush), never closed: as a killed process leaves it
+    w._f = None  # noqa: SLF001 - the process is gone: nothing more is written
+    path.write_bytes(raw[:len(raw) - cut])
+
+
+def test_old_append_after_a_truncated_member_is_recovered(tmp_path):
+    """The issue's file: a killed session's member (no end marker, last line cut), then the resumed session's
+    member appended by the old writer. gzip fails on it (`invalid block type` / `invalid distance code`)."""
+    import gzip
+
+    path = tmp_path / "vlm_calls.jsonl.gz"
+    _killed(path, ["a", "b", "c"], cut=9)
+    with gzip.open(path, "at", encoding="utf-8") as f:  # the old writer: a new member after the broken one
+        f.write(store.canonical_json({"type": "header", "format": store.FORMAT, "model": "m"}) + "\n")
+        f.write(store.canonical_json({"type": "call", "key": "d", "meta": {}, "reply": {}}) + "\n")
+    with pytest.raises(Exception):  # noqa: B017 - zlib.error or EOFError, as any gzip reader
+        gzip.open(path).read()
+    rec = store.read_record(path)
+    assert sorted(rec.calls) == ["a", "b", "d"] and not rec.clean and rec.header is not None
+    assert any("truncated last line" in d for d in rec.dropped)
+
+
+def test_writer_repairs_a_killed_record_before_appending(tmp_path):
+    import gzip
+
+    path = tmp_path / "vlm_calls.jsonl.gz"
+    _killed(path, ["a", "b"])
+    assert not store.read_record(path).clean
+    w = store.RecordWriter(path, {"model": "m"})
+    assert store.read_record(path).calls.keys() == {"a", "b"}  # opening alone changes nothing (lazy)
+    _calls(w, ["c"])
+    w.close()
+    assert w.repaired and "truncated" in w.repaired[0]
+    lines = gzip.open(path, "rt").read().splitlines()  # a standard reader reads it all
+    assert [json.loads(x).get("key") for x in lines] == [None, "a", "b", None, "c"]
+    rec = store.read_record(path)
+    assert rec.clean and not rec.dropped and sorted(rec.calls) == ["a", "b", "c"]
+
+
+def test_plain_record_with_a_cut_and_a_garbled_line(tmp_path):
+    path = tmp_path / "r.jsonl"
+    w = store.RecordWriter(path, {"model": "m"})
+    _calls(w, ["a", "b"])
+    w.close()
+    text = path.read_text().splitlines()
+    path.write_text("\n".join([text[0], "{garbled", text[1], "[1, 2]", text[2][:-5]]))
+    rec = store.read_record(path)
+    assert sorted(rec.calls) == ["a"] and len(rec.dropped) == 3 and not rec.clean
+    w = store.RecordWriter(path, {"model": "m"})
+    _calls(w, ["c"])
+    w.close()
+    rec = store.read_record(path)
+    assert rec.clean and sorted(rec.calls) == ["a", "c"]
+
+
+def test_a_writer_that_makes_no_call_leaves_the_record_alone(tmp_path):
+    path = tmp_path / "vlm_calls.jsonl.gz"
+    w = store.RecordWriter(path, {"model": "m"})
+    _calls(w, ["a"])
+    w.close()
+    before = path.read_bytes()
+    store.RecordWriter(path, {"model": "other settings"}).close()  # a refused run
+    assert path.read_bytes() == before
+
+
+def test_replay_of_a_record_without_a_readable_header_is_a_value_error(tmp_path):
+    path = tmp_path / "r.jsonl.gz"
+    path.write_bytes(b"\x1f\x8b\x08\x00garbage")
+    with pytest.raises(ValueError, match="no readable header"):
+        ReplayProposer(path)
+
+
+@pytest.mark.parametrize("max_decisions", [1, 3, 19, 20, 200])
+def test_cost_line_at_most_is_never_below_typical(max_decisions):
+    import re
+
+    from ttsjax.policy.vlm.proposer import cost_line
+
+    line = cost_line(10, 3, 2, max_decisions)
+    nums = [float(x.replace(",", "")) for x in re.findall(r"~?([\d,]+) requests", line)]
+    typical, worst = nums
+    assert typical <= worst, line
+    assert f"~{min(20, max_decisions)} decisions" in line

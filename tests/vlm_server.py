@@ -18,20 +18,52 @@ def default_reply(body: dict, index: int) -> str:
     return json.dumps({"x": x, "y": float(seed % 3 - 1), "z": 0.25})
 
 
+class _Trickle:
+    """A handler's output stream that sends what it is given one byte every `server.trickle` seconds; a
+    client hanging up ends it (later writes are dropped), counted in `server.cut_off`."""
+
+    def __init__(self, raw, server):
+        self.raw, self.server, self.gone = raw, server, False
+
+    def write(self, data):
+        data = bytes(data)
+        for i in range(len(data)):  # bounded: one reply's bytes
+            if self.gone:
+                break
+            try:
+                self.raw.write(data[i:i + 1])
+                self.raw.flush()
+            except OSError:
+                self.gone = True
+                with self.server.lock:
+                    self.server.cut_off += 1
+                break
+            time.sleep(self.server.trickle)
+        return len(data)
+
+    def flush(self):
+        pass
+
+
 class ScriptedServer:
     """`reply(body, choice_index) -> str` content; `supports_n`: True, False (400 on n > 1) or "ignore"
     (answers one choice); `supports_schema`: False gives 400 to `response_format`; `statuses`: HTTP statuses
     returned by the first requests, in order (e.g. [429]); `delay(request_number) -> seconds` before answering;
     `usage` = (prompt_tokens, completion_tokens per choice); `close_every` k > 0: the server closes the
     connection after every k-th request, silently (as a keep-alive timeout does) or, with `announce_close`, with a
-    "Connection: close" header. `requests` holds the bodies received, `connections` counts accepted TCP
-    connections."""
+    "Connection: close" header; `response(body, request_number)` -> a dict (sent as JSON) or bytes (sent as
+    they are) replaces a 200 reply's body (None: the usual one); `trickle` > 0: the whole HTTP response
+    (status line, headers, body) is sent one byte every `trickle` seconds (a server that keeps a connection
+    alive without ever finishing). `requests` holds the bodies received, `connections` counts accepted TCP
+    connections, `cut_off` the replies whose client hung up before the last byte."""
 
     def __init__(self, reply=default_reply, supports_n=True, supports_schema=True, statuses=(), delay=None,
-                 usage=(100, 10), close_every=0, announce_close=False):
+                 usage=(100, 10), close_every=0, announce_close=False, response=None, trickle=0.0):
         self.reply, self.supports_n, self.supports_schema = reply, supports_n, supports_schema
         self.statuses, self.delay, self.usage = list(statuses), delay, usage
         self.close_every, self.announce_close = close_every, announce_close
+        self.response, self.trickle = response, trickle
+        self.cut_off = 0
         self.requests: list[dict] = []
         self.connections = 0
         self.open_sockets: list[socket.socket] = []
@@ -51,7 +83,9 @@ class ScriptedServer:
                     server.open_sockets.append(self.connection)
 
             def _send(self, status, obj):
-                data = json.dumps(obj).encode()
+                data = obj if isinstance(obj, bytes) else json.dumps(obj).encode()
+                if server.trickle > 0:
+                    self.wfile = _Trickle(self.wfile, server)
                 self.send_response(status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
@@ -86,6 +120,9 @@ class ScriptedServer:
                     n = 1
                 choices = [{"index": i, "message": {"role": "assistant", "content": server.reply(body, i)},
                             "finish_reason": "stop"} for i in range(n)]
+                custom = server.response(body, count) if server.response is not None else None
+                if custom is not None:
+                    return self._send(200, custom)
                 p, c = server.usage
                 self._send(200, {"id": f"cmpl-{count}", "object": "chat.completion", "model": body.get("model"),
                                  "choices": choices,

@@ -38,7 +38,7 @@ USAGE_STATUSES = ("ok", "missing", "malformed")
 USAGE_MAX = 2 ** 24
 _NEST = 3  # how deep _from_obj looks for {x, y, z} (a reply nests it one level, e.g. {"waypoint": {...}})
 
-_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf(?:inity)?)"
+_NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf(?:inity)?)"
 _LIST = re.compile(rf"[\[(]\s*({_NUM})\s*,\s*({_NUM})\s*,\s*({_NUM})\s*[\])]", re.IGNORECASE)
 _KV = {k: re.compile(rf"(?<![A-Za-z_]){k}\s*[\"']?\s*(?:=|:)\s*({_NUM})", re.IGNORECASE) for k in "xyz"}
 
