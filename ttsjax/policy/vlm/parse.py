@@ -34,7 +34,7 @@ REASONS = ("ok", "empty", "no_waypoint", "non_finite", "out_of_range", "request_
 # the response counts 0 tokens rather than a made-up number).
 USAGE_STATUSES = ("ok", "missing", "malformed")
 # Tokens of one count in one response at most. Above any model's context window, yet so small that the
-# evaluator's per-decision int32 sums (Par x Ser responses) cannot wrap: 2**24 x 2 x 64 < 2**31.
+# evaluator's per-decision int32 sums (at most Par x Ser responses of 2 counts) cannot wrap while Par x Ser < 64.
 USAGE_MAX = 2 ** 24
 _NEST = 3  # how deep _from_obj looks for {x, y, z} (a reply nests it one level, e.g. {"waypoint": {...}})
 
