@@ -145,11 +145,12 @@ class RunOptions:
     model: str | None = opt("str", None, "host", "model name as the server knows it", group="vlm")
     api_key_env: str = opt("str", "OPENAI_API_KEY", "host", "environment variable holding the API key", group="vlm")
     max_concurrency: int = opt("posint", 8, "host", "HTTP requests in flight at most", group="vlm")
-    timeout: float = opt("float", 60.0, "host", "socket timeout per request, seconds", **POSITIVE, group="vlm")
+    timeout: float = opt("float", 60.0, "host", "deadline of each request attempt (connect, headers and the "
+                         "whole reply), seconds", group="vlm", **POSITIVE)
     max_retries: int = opt("int", 4, "host", "retries on 429/5xx/timeouts/connection errors", low=0,
                            group="vlm")
     temperature: float = opt("float", 0.7, "host", "sampling temperature (the OpenAI API's range)", low=0.0,
-                               high=2.0, group="vlm")
+                             high=2.0, group="vlm")
     max_tokens: int = opt("posint", 256, "host", "completion tokens per reply at most", group="vlm")
     image_source: str = opt("str", "auto", "host", "rgb (MuJoCo renderer, needs GL), depth (grayscale depth "
                             "views), auto", choices=("auto", "rgb", "depth"), group="vlm")
