@@ -93,3 +93,35 @@ def test_overwrite_replaces_a_finished_sweep_with_the_new_grid(tmp_path, capsys)
     assert (out / "summary.csv").read_text() == (fresh / "summary.csv").read_text()
     assert json.loads((out / new[0] / "metrics.json").read_text()) == json.loads(
         (fresh / new[0] / "metrics.json").read_text())
+
+
+def test_a_host_vlm_group_runs_alone_against_the_server_and_equals_its_run(tmp_path, capsys):
+    """A configuration with `vlm = "openai"` is a host group of its own; its folder equals `ttsjax run` of the
+    same settings against the same (deterministic) loopback server, and the surrogate configuration beside it
+    never calls the server."""
+    from vlm_server import ScriptedServer
+
+    settings = dict(split="ci_ts", episodes=2, engine="rigid", resolution=8, max_decisions=3, batch_size=2,
+                    par=2, ser=1)
+    fixed = "\n".join(f"{k} = {json.dumps(v)}" for k, v in settings.items())
+    with ScriptedServer() as server:
+        host = {"vlm": "openai", "base_url": server.url, "model": "scripted", "image_source": "depth",
+                "image_size": 32, "timeout": 2.0, "max_retries": 1}
+        grid = tmp_path / "grid.toml"
+        grid.write_text(f"[fixed]\n{fixed}\n\n[grid]\nalpha = [10.0]\n\n[[include]]\n"
+                        + "\n".join(f"{k} = {json.dumps(v)}" for k, v in host.items()) + "\n")
+        sweep = S.load_sweep(grid)
+        assert [c.settings["vlm"] for c in sweep.configs] == [None, "openai"]
+        result = S.run_sweep(grid, tmp_path / "out")
+        assert len(result["groups"]) == 2                                  # the host configuration alone
+        calls = len(server.requests)
+        assert calls > 0
+        flags = [f"--{k.replace('_', '-')}={v}" for k, v in {**settings, **host}.items()]
+        assert cli.main(["run", *flags, "--quiet", "--out", str(tmp_path / "alone")]) == 0, capsys.readouterr().err
+        assert len(server.requests) == 2 * calls                          # the same calls again
+    host_name = sweep.configs[1].name
+    got = pq.read_table(result["out"] / host_name / "episodes.parquet").sort_by("episode_id")
+    want = pq.read_table(tmp_path / "alone" / "episodes.parquet").sort_by("episode_id")
+    for col in ("episode_id", "success", "termination", "decisions", "tokens", "waypoints"):
+        assert got[col].to_pylist() == want[col].to_pylist(), col
+    assert json.loads((result["out"] / host_name / "metrics.json").read_text())["vlm"]["calls"] > 0
