@@ -26,7 +26,9 @@ jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
-try:  # hypothesis keeps its example database in ./.hypothesis by default
+# hypothesis keeps its example database and its caches (constants, unicode data) in ./.hypothesis by default
+os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", str(_tmp / "hypothesis"))
+try:
     from hypothesis import settings
 
     settings.register_profile("ttsjax-tests", database=None)

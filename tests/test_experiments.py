@@ -7,10 +7,12 @@ import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # the experiment 6 script end to end (~60 s of compiles): `pytest -m slow`
 def test_score_grid_script_writes_table_figures_and_timing(tmp_path):
     out = tmp_path / "grid"
     res = subprocess.run(

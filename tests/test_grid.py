@@ -79,6 +79,7 @@ print(json.dumps({"same": out[1] == out[2], "n": len(out[1])}))
 """
 
 
+@pytest.mark.slow  # a subprocess with its own compiles (~25 s from an empty cache): `pytest -m slow`
 def test_splitting_batches_over_two_host_devices_gives_the_same_records(tmp_path):
     import json
     import subprocess
