@@ -6,6 +6,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
+from test_sweep import FIXED as SWEEP_FIXED
 
 from ttsjax import cli
 from ttsjax import sweep as S
@@ -13,17 +14,7 @@ from ttsjax.evaluation import loop as EV
 from ttsjax.policy import proposers as P
 from ttsjax.world import episodes
 
-FIXED = """[fixed]
-split = "ci_ts"
-episodes = 4
-engine = "rigid"
-resolution = 8
-max_decisions = 12
-decision_time = 3.0
-batch_size = 4
-par = 2
-ser = 2
-"""
+FIXED = SWEEP_FIXED + "par = 2\n"   # tests/test_sweep.py's settings, two candidates
 GRID = FIXED + """
 [grid]
 reflection = ["helps", "neutral"]
