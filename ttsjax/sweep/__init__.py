@@ -13,7 +13,8 @@ such a configuration runs alone. `split` and `episodes` choose the episodes (ite
 is *traced* (an `EvalParams` field or what sets one: par, ser, weights, alpha, roi, reflection, max_speed,
 false_stop_prob, detect_prob, `surrogate.<field>`): a batch axis of one compiled program.
 
-  spec.py     grid files, the keys a grid may set, coercion, expansion, validation (GridError)
+  spec.py     grid files, the keys a grid may set, coercion, expansion, validation
+  errors.py   SweepError, GridError (every problem of a grid file), SweepMismatchError
   plan.py     statuses and resume checks in the sweep folder, groups, the --dry-run description
   launch.py   running the groups (`run_sweep`), sweep.json
   summary.py  summary.csv and summary.md
@@ -22,6 +23,7 @@ Options -> EvalConfig / EvalParams / config.json are `ttsjax.evaluation.runspec`
 This package imports nothing from `ttsjax.cli`.
 """
 
+from ttsjax.sweep.errors import GridError, SweepError, SweepMismatchError
 from ttsjax.sweep.launch import SweepProgress, run_sweep
 from ttsjax.sweep.plan import Group, default_out, describe, done_ids, make_groups, plan
 from ttsjax.sweep.spec import (
@@ -29,10 +31,7 @@ from ttsjax.sweep.spec import (
     SWEEP_LEVEL,
     TOP_LEVEL,
     Configuration,
-    GridError,
     Sweep,
-    SweepError,
-    SweepMismatchError,
     config_name,
     expand,
     load_sweep,

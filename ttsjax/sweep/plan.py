@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from ttsjax.evaluation import runspec
-from ttsjax.sweep.spec import Sweep, SweepMismatchError, fmt_value, role_of
+from ttsjax.sweep.errors import SweepMismatchError
+from ttsjax.sweep.spec import Sweep, fmt_value, role_of
 
 
 @dataclasses.dataclass

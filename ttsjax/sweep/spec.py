@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ttsjax.evaluation import runspec
 from ttsjax.evaluation.options import OPTIONS, Option, SettingsError, range_problem
+from ttsjax.sweep.errors import GridError
 
 try:
     import tomllib
@@ -26,34 +27,9 @@ SWEEP_LEVEL = tuple(k for k, o in OPTIONS.items() if o.role == "sweep")   # `tts
 TOP_LEVEL = ("name", "description", "fixed", "grid", "include")
 # config.json keys that do not change any episode's result: not compared when a configuration resumes
 RESUME_IGNORED = frozenset({"resume", "overwrite", "out_dir", "notes", "sweep", "eval.batch_size"})
-MAX_LISTED = 40                 # problems printed at most (GridError.problems has all)
 # configurations a grid may expand to (`ttsjax sweep --max-configurations` raises it); checked on the list
 # lengths before expanding: a 10^6-configuration grid took minutes just to validate and print
 MAX_CONFIGURATIONS = 10_000
-
-
-class SweepError(Exception):
-    """A user error of `ttsjax sweep` (the CLI prints it and exits 2)."""
-
-
-class GridError(SweepError):
-    """An invalid grid file: every problem found, each naming where it is."""
-
-    def __init__(self, problems, source=None):
-        self.problems = list(problems)
-        self.source = source
-        where = f"{source}: " if source is not None else ""
-        if len(self.problems) == 1:
-            super().__init__(f"{where}invalid grid: {self.problems[0]}")
-        else:
-            shown = self.problems[:MAX_LISTED] + ([f"... and {len(self.problems) - MAX_LISTED} more"]
-                                                  if len(self.problems) > MAX_LISTED else [])
-            super().__init__(f"{where}invalid grid ({len(self.problems)} problems):\n" +
-                             "\n".join(f"  - {p}" for p in shown))
-
-
-class SweepMismatchError(SweepError):
-    """--out holds a sweep that the grid no longer describes (resuming it would mix different settings)."""
 
 
 # ---- the keys a grid may set ---------------------------------------------------------------------------
@@ -81,8 +57,7 @@ def surrogate_default(key: str) -> float:
     """The `SurrogateParams` default of a `surrogate.<field>` key."""
     from ttsjax.policy import proposers
 
-    field = key[len("surrogate."):]
-    return float(next(f.default for f in dataclasses.fields(proposers.SurrogateParams) if f.name == field))
+    return float(getattr(proposers.SurrogateParams(), key[len("surrogate."):]))
 
 
 def role_of(key: str) -> str:
