@@ -10,9 +10,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
-
-import jax  # noqa: E402
+from ttsjax.cli.common import setup_jax
 
 ROOT = Path(__file__).resolve().parents[1]
 # Chosen when conftest is imported, before any test module compiles anything (tmp_path_factory is not
@@ -22,9 +20,7 @@ _kept = os.environ.get("TTSJAX_TEST_JAX_CACHE")
 _cache = Path(_kept) if _kept else _tmp / "jax"
 os.environ["TTSJAX_JAX_CACHE"] = str(_cache)          # cli.common.setup_jax, in-process and in subprocesses
 os.environ["TTSJAX_CACHE"] = str(_tmp / "ttsjax")     # ttsjax.policy.learned.demos.cache_dir
-jax.config.update("jax_compilation_cache_dir", str(_cache))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+setup_jax()                                           # CPU, and the cache above, as the commands set it
 
 # hypothesis keeps its example database and its caches (constants, unicode data) in ./.hypothesis by default
 os.environ.setdefault("HYPOTHESIS_STORAGE_DIRECTORY", str(_tmp / "hypothesis"))
