@@ -39,7 +39,20 @@ def test_show_writes_png(tmp_path):
     out = tmp_path / "ep.png"
     assert scene_cli.main(["show", f"{SPLIT}/1", "--out", str(out), "--resolution", str(RES)]) == 0
     data = out.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image
+
+    from ttsjax.viz import topdown
+
+    img = matplotlib.image.imread(out)[..., :3]          # what the figure shows, not just that a file exists
+    h, w = img.shape[:2]
+    close_up = img[int(0.1 * h):int(0.6 * h), int(0.43 * w):int(0.76 * w)]   # the middle panel, legend excluded
+    has = lambda part, rgba, tol=0.06: int(np.sum(np.all(np.abs(part - np.array(rgba[:3])) < tol, -1)))  # noqa: E731
+    ep = E.load_split(SPLIT)[1]
+    assert has(close_up, topdown.TARGET_RGBA) > 30        # the target (its marker and footprint) in the close-up
+    assert (has(close_up, topdown.DISTRACTOR_RGBA) > 30) == bool(ep.distractors)
+    gray = img[int(0.7 * h):int(0.94 * h), : int(0.9 * w)]                   # the five depth panels
+    assert len(np.unique(np.round(gray.reshape(-1, 3), 2), axis=0)) > 10       # several depth levels shown
 
 
 def test_export_mjcf_and_depth_match_mj_ray(tmp_path):
