@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
+from ttsjax.evaluation import batching
 from ttsjax.evaluation import metrics as M
 from ttsjax.evaluation import results as R
 from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_arrays  # noqa: F401
@@ -67,6 +68,8 @@ class Evaluator:
         self.act = jax.jit(self.env.act)
         self.step = jax.jit(self.step_batch)
         self._select = pipeline.make_select(self.pipe)
+        self._programs = batching.Programs(self.env)    # the loop's jitted refill / init / tail gather
+        self.stats: dict = {}                            # host time by stage of the last run_many (batching)
 
     def default_params(self, par: int | None = None, ser: int | None = None) -> EvalParams:
         par = self.config.p_max if par is None else par
@@ -141,69 +144,27 @@ class Evaluator:
             raise ValueError("a host proposer runs one configuration at a time; got "
                              f"{len(params)} parameter sets")
         stacked = stack_params(params)
-        b = self.config.batch_size
-        flush_every = flush_every or b
         pads = self.env.pads([episodes[k] for k in sorted({it[0] for it in items})])
-        queue = list(range(len(items)))[::-1]
-        slot_of: list[int | None] = [None] * b
-        slot_config = np.zeros(b, np.int32)
-        slots, states = [], []
-        for slot in range(b):
-            j = queue.pop() if queue else None
-            k, c, rng = items[j] if j is not None else (items[0][0], 0, 0)
-            item = self.env.load(episodes[k], slot, pads)
-            if j is None:
-                item = item.replace(real=jnp.bool_(False))
-            slot_of[slot] = j
-            slot_config[slot] = c
-            slots.append(item)
-            states.append(self.env.init(item, seed, rng))
-        stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-        eps, state = stack(slots), stack(states)
-        rows: dict[int, list] = {j: [] for j in range(len(items))}
-        finished: list[int] = []
-        n_finished = 0
-        final: dict[int, dict] = {}
-        decision = 0
-        while any(j is not None for j in slot_of):
-            if self.proposer.jax_native:
-                state, log = self.step(eps, state, stacked, slot_config)
-            else:
-                state, log = self._host_step(eps, state, stacked, slot_config,
-                                             [episodes[items[j][0]] if j is not None else None for j in slot_of])
-            log = jax.device_get(log)
-            decision += 1
-            done_now = ~np.asarray(state.active)
-            term = np.asarray(state.termination)
-            for slot, j in enumerate(slot_of):
-                if j is None:
-                    continue
-                if log.active[slot]:
-                    rows[j].append(jax.tree.map(lambda a, s=slot: a[s], log))
-                if done_now[slot] and term[slot] != TERM_RUNNING:
-                    final[j] = jax.tree.map(lambda a, s=slot: np.asarray(a[s]), jax.device_get(
-                        state.replace(uav=None, dist_history=None, key=None)))
-                    finished.append(j)
-                    n_finished += 1
-                    nxt = queue.pop() if queue else None
-                    slot_of[slot] = nxt
-                    if nxt is not None:
-                        k, c, rng = items[nxt]
-                        slot_config[slot] = c
-                        item = self.env.load(episodes[k], slot, pads)
-                        eps = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), eps, item)
-                        state = jax.tree.map(lambda a, x, s=slot: a.at[s].set(x), state,
-                                             self.env.init(item, seed, rng))
-                    else:
-                        eps = eps.replace(real=eps.real.at[slot].set(False))
-            if on_decision is not None:
-                on_decision(decision, sum(j is not None for j in slot_of), n_finished)
-            if len(finished) >= flush_every or (finished and not any(j is not None for j in slot_of)):
-                chunk, finished = finished, []
-                for c in sorted({items[j][1] for j in chunk}):
-                    mine = [j for j in chunk if items[j][1] == c]
-                    yield c, *self._records([episodes[items[j][0]] for j in mine], [final.pop(j) for j in mine],
-                                            [rows.pop(j) for j in mine])
+        if self.proposer.jax_native:
+            def step(eps, state, slot_config, slot_items):
+                return self.step(eps, state, stacked, slot_config)
+        else:
+            def step(eps, state, slot_config, slot_items):
+                return self._host_step(eps, state, stacked, slot_config,
+                                       [episodes[items[j][0]] if j >= 0 else None for j in slot_items])
+        self.stats = {}
+        for chunk in batching.batch_slots(self.env, self._programs, step, episodes, items, seed, pads,
+                                          tail=self.config.tail, flush_every=flush_every, on_decision=on_decision,
+                                          stats=self.stats):
+            tic = time.perf_counter()
+            for c in sorted({items[f.item][1] for f in chunk}):
+                mine = [f for f in chunk if items[f.item][1] == c]
+                records = self._records([episodes[items[f.item][0]] for f in mine], [f.final for f in mine],
+                                        [f.logs for f in mine])
+                self.stats["seconds"]["records"] = self.stats["seconds"].get("records", 0.0) + (
+                    time.perf_counter() - tic)
+                yield c, *records
+                tic = time.perf_counter()
 
     def run_batch(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0):
         """All episodes at once (at most batch_size of them). Returns (EpisodeRecords, decisions table)."""
@@ -217,30 +178,34 @@ class Evaluator:
         records.sort(key=lambda r: order[r.episode_id])
         return records, pa.concat_tables(tables)
 
-    def _records(self, episodes, finals, rows):
-        """EpisodeRecords and the decisions table of finished episodes from their per-decision log rows."""
+    def _records(self, episodes, finals, logs):
+        """EpisodeRecords and the decisions table of finished episodes from their final loop-state slices and
+        their log rows (one `StepLog` per episode, leaves (decisions, ...), in decision order)."""
         records = []
-        for e, f, rs in zip(episodes, finals, rows):
-            end = np.array([r.end_position for r in rs]).reshape(-1, 3)
+        for e, f, lg in zip(episodes, finals, logs):
+            end = np.asarray(lg.end_position).reshape(-1, 3)
             records.append(M.EpisodeRecord(
                 episode_id=e.episode_id, split=e.split, difficulty=e.difficulty, target=e.target_position,
                 reference_path=e.reference_path, reference_length=e.reference_length,
                 path=np.concatenate([np.asarray(e.start_pos, float)[None], end]),
-                waypoints=np.array([r.decision.waypoint for r in rs]).reshape(-1, 3),
+                waypoints=np.asarray(lg.decision.waypoint).reshape(-1, 3),
                 stop_index=int(f.stop_index), stop_position=f.stop_position, collision=bool(f.collision),
-                termination=TERMINATIONS[int(f.termination)], tokens=int(f.tokens), decisions=len(rs)))
-        n_max = max(len(rs) for rs in rows)
-        template = rows[0][0]
-        padded = []
-        for rs in rows:
-            fill = [jax.tree.map(np.zeros_like, template)] * (n_max - len(rs))
-            padded.append(jax.tree.map(lambda *a: np.stack(a), *(rs + fill)))
-        logs = jax.tree.map(lambda *a: np.stack(a), *padded)                     # (E, S, ...)
-        active = np.arange(n_max)[None, :] < np.array([len(rs) for rs in rows])[:, None]
-        dec = logs.decision
+                termination=TERMINATIONS[int(f.termination)], tokens=int(f.tokens), decisions=len(end)))
+        lengths = np.array([len(lg.end_position) for lg in logs])
+        n_max = int(lengths.max())
+
+        def pad_stack(*leaves):  # (n_i, ...) per episode -> (E, n_max, ...), zeros past each episode's end
+            out = np.zeros((len(leaves), n_max) + leaves[0].shape[1:], leaves[0].dtype)
+            for i, a in enumerate(leaves):
+                out[i, : len(a)] = a
+            return out
+
+        padded = jax.tree.map(pad_stack, *logs)                                  # (E, S, ...)
+        active = np.arange(n_max)[None, :] < lengths[:, None]
+        dec = padded.decision
         table = R.decisions_from_arrays(
-            [e.episode_id for e in episodes], active, logs.position, dec.candidates,
-            {t: getattr(dec.scores, t) for t in R.SCORE_TERMS}, dec.chosen, dec.waypoint, dec.tokens, logs.stop)
+            [e.episode_id for e in episodes], active, padded.position, dec.candidates,
+            {t: getattr(dec.scores, t) for t in R.SCORE_TERMS}, dec.chosen, dec.waypoint, dec.tokens, padded.stop)
         return records, table
 
 

@@ -132,6 +132,9 @@ class RunOptions:
     false_stop_prob: float = opt("float", 0.0, "traced",
                                  "probability that a visible look-alike distractor triggers a stop", **PROBABILITY)
     batch_size: int = opt("posint", 64, "static")
+    tail: str = opt("str", "full", "static", "the last episodes once the queue is empty: full (batch_size slots "
+                    "to the end) or shrink (smaller static batches; floats move as for a batch size change)",
+                    choices=("full", "shrink"))
     seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")

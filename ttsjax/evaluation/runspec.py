@@ -59,7 +59,7 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
         goal_mode=args.goal_mode, assistant=args.assistant, safety_notice=not args.no_safety_notice,
         depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
         decision_time=args.decision_time, max_decisions=args.max_decisions,
-        batch_size=min(args.batch_size, max(n_items, 1)))
+        batch_size=min(args.batch_size, max(n_items, 1)), tail=getattr(args, "tail", "full"))
 
 
 def value_problems(args, cli_names: bool = True) -> list[str]:

@@ -24,6 +24,9 @@ from ttsjax.world.episodes import MAX_DISTRACTORS
 TERM_RUNNING = -1
 TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps")
 T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS = range(4)
+# How a run's last episodes are batched once the queue is empty (ttsjax.evaluation.batching): "full" keeps
+# batch_size slots to the end (the baseline loop), "shrink" moves them into smaller static batches.
+TAIL_MODES = ("full", "shrink")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +51,7 @@ class EvalConfig:
     max_distractors: int = MAX_DISTRACTORS
     geom_bucket: int = 256
     path_bucket: int = 64
+    tail: str = "full"
 
     def __post_init__(self):
         if self.assistant not in assistant.LEVELS:
@@ -60,6 +64,8 @@ class EvalConfig:
             raise ValueError(f"unknown proposer {self.proposer!r}; valid: {sorted(registry.PROPOSERS)}")
         if not (1 <= self.resolution <= 256):
             raise ValueError(f"resolution must be in 1..256, got {self.resolution}")
+        if self.tail not in TAIL_MODES:
+            raise ValueError(f"unknown tail mode {self.tail!r}; valid: {TAIL_MODES}")
         if self.max_decisions < 1 or self.batch_size < 1:
             raise ValueError("max_decisions and batch_size must be >= 1")
         pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode)

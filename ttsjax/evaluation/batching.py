@@ -1,0 +1,333 @@
+"""Continuous batching for `Evaluator.run_many`, with the host out of the compiled step's way.
+
+`batch_slots` flies a queue of items (episode position, configuration index, random-stream index) through
+`batch_size` slots: a slot whose episode ends takes the next item, in queue order, the lowest slot first. Per
+decision the host does, in this order:
+  1. wait for decision t and fetch, in one transfer, its `StepLog` and a slice of the loop state (every
+     `LoopState` field but the UAV state, the distance history and the key: what a record needs);
+  2. find the slots whose episode ended at t; one jitted call (`Programs.refill`) scatters the incoming items'
+     episodes into those slots, with their initial states computed inside the same program (`env.init`,
+     vmapped), and marks a slot left empty as padding (`real` False);
+  3. with `tail == "shrink"` and the queue empty: move the live episodes into a smaller batch (below);
+  4. dispatch decision t + 1 (JAX dispatch is asynchronous: the device computes it during steps 5-7);
+  5. copy the log into a ring buffer of the last decisions (`LogRing`), and cut the rows of the episodes
+     that ended at t out of it with one fancy index per log leaf;
+  6. report progress; every `flush_every` finished items (and at the end) hand them to the consumer, which
+     builds records and may write a results part while the device computes;
+  7. stage the next queue items on the host (`Staging`), so a refill rarely waits for one.
+Nothing is read per slot from the device, and no array is updated leaf by leaf: the device sees one refill and
+one step per decision.
+
+Staging: each episode is exactly `Environment.load`'s arrays (`episode_arrays`, padded to the run's pads),
+built once per episode position as NumPy, with `host_id` 0 (the slot sets it: the MuJoCo depth backend's
+scene table is indexed by slot, and the episode's scene is registered there when it enters a slot), and
+dropped after the last item that uses it is loaded. The code is generic over the fields of `EpisodeArrays`
+and `LoopState` (tree maps); it names only `host_id` and `real` (the slot protocol) and the three state
+fields it does not fetch.
+
+The tail (`EvalConfig.tail`): "full" (default, the baseline's loop) keeps `batch_size` slots until the last
+episode ends, so the few episodes still flying when the queue runs dry pay for the whole batch (its flight,
+decision and detector are vmapped and cost the same for an ended slot). "shrink": once the queue is empty,
+whenever the live episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 4**k, at least
+`TAIL_MIN`), they are gathered, in slot order, into a batch of that size (padded with ended slots), and the
+step runs at that size: compiled on first use and kept (the persistent compilation cache keeps it across
+runs). Discrete outcomes do not change; floats move by XLA's per-shape rounding, as for a batch size change
+(docs/results.md). Episodes end, and are reported, in the same order as with "full".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import jax
+import numpy as np
+
+from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_arrays
+from ttsjax.evaluation.settings import TAIL_MODES, TERM_RUNNING
+from ttsjax.world import maps
+from ttsjax.world.episodes import Episode
+from ttsjax.world.scene import Geoms
+
+TAIL_FACTOR = 4      # each smaller tail size is the previous one / TAIL_FACTOR ...
+TAIL_MIN = 16        # ... and at least this many slots (below it a step costs little more than its overhead)
+REFILL_BUCKET = 4    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes)
+STAGE_AHEAD = 8      # items staged ahead of the queue head: at least this, or twice the last refill
+STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched (no record needs them)
+
+
+def tail_sizes(batch_size: int, tail: str = "shrink") -> tuple[int, ...]:
+    """The static batch sizes a run may use, largest first: (batch_size,) for tail "full"; for "shrink" also
+    batch_size // 4, // 16, ... while at least TAIL_MIN (batch 256: 256, 64, 16; batch 24: 24 only)."""
+    if tail not in TAIL_MODES:
+        raise ValueError(f"unknown tail mode {tail!r}; valid: {TAIL_MODES}")
+    sizes = [int(batch_size)]
+    while tail == "shrink" and sizes[-1] // TAIL_FACTOR >= TAIL_MIN:
+        sizes.append(sizes[-1] // TAIL_FACTOR)
+    return tuple(sizes)
+
+
+def refill_bucket(n: int, cap: int) -> int:
+    """Padded length of a refill of n slots: the smallest power of REFILL_BUCKET >= n, at most cap."""
+    size = REFILL_BUCKET
+    while size < n:
+        size *= REFILL_BUCKET
+    return min(size, cap)
+
+
+def stage_episode(env: Environment, ep: Episode, pads) -> EpisodeArrays:
+    """`env.load(ep, slot, pads)` as NumPy arrays with host_id 0, without registering the scene."""
+    config = dataclasses.replace(env.config, path_bucket=pads[1])
+    return jax.tree.map(np.asarray, episode_arrays(ep, 0, config, pads[0]))
+
+
+def register_scene(env: Environment, ep: Episode, slot: int) -> None:
+    """What `env.load` registers: the episode's obstacles as the MuJoCo depth backend's scene `slot`."""
+    if env.depth_host is not None:
+        env.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms]))
+
+
+def stack(trees):
+    """Pytrees of NumPy arrays -> one pytree with a new leading axis."""
+    return jax.tree.map(lambda *a: np.stack(a), *trees)
+
+
+def state_slice(state: LoopState) -> LoopState:
+    """The loop state without the fields in STATE_SKIPPED (None there): fetched every decision."""
+    return state.replace(**{name: None for name in STATE_SKIPPED})
+
+
+class Programs:
+    """The jitted pieces of the loop around the step, built once per environment (shapes compile lazily).
+
+    init(rows (B, ...), rng (B,), seed): `env.init` of every row (vmapped; bit-identical to the eager call).
+    refill(eps, state, slots (R,), rows (R, ...), rng (R,), seed): rows and their initial states scattered
+      into `slots` (an index >= B is dropped: padding).
+    clear(eps, mask (B,)): `real` False where mask (a slot left empty).
+    take(tree, index (b,)): every leaf gathered along its batch axis (the tail's move to a smaller batch)."""
+
+    def __init__(self, env: Environment):
+        def init(rows, rng, seed):
+            return jax.vmap(env.init, in_axes=(0, None, 0))(rows, seed, rng)
+
+        def refill(eps, state, slots, rows, rng, seed):
+            put = lambda a, r: a.at[slots].set(r, mode="drop")  # noqa: E731
+            return jax.tree.map(put, eps, rows), jax.tree.map(put, state, init(rows, rng, seed))
+
+        self.init = jax.jit(init, static_argnums=2)
+        self.refill = jax.jit(refill, static_argnames="seed", donate_argnums=(0, 1))
+        self.clear = jax.jit(lambda eps, mask: eps.replace(real=eps.real & ~mask))
+        self.take = jax.jit(lambda tree, index: jax.tree.map(lambda a: a[index], tree))
+
+
+class Staging:
+    """Host (NumPy) copies of the queue's episodes (`stage_episode`), one per episode position, built on first
+    use and dropped once the last item using it has been taken. `seconds` accumulates the build time."""
+
+    def __init__(self, env: Environment, episodes: Sequence[Episode], items, pads):
+        self.env, self.episodes, self.items, self.pads = env, episodes, items, pads
+        self._rows: dict[int, EpisodeArrays] = {}
+        self._last = {k: j for j, (k, _, _) in enumerate(items)}
+        self.seconds = 0.0
+
+    def episode(self, k: int) -> EpisodeArrays:
+        if k not in self._rows:
+            t = time.perf_counter()
+            self._rows[k] = stage_episode(self.env, self.episodes[k], self.pads)
+            self.seconds += time.perf_counter() - t
+        return self._rows[k]
+
+    def prefetch(self, js) -> None:
+        for j in js:
+            self.episode(self.items[j][0])
+
+    def take(self, j: int) -> EpisodeArrays:
+        k = self.items[j][0]
+        row = self.episode(k)
+        if self._last[k] == j:
+            del self._rows[k]
+        return row
+
+
+class LogRing:
+    """The fetched logs of the last decisions, leaf by leaf in arrays (capacity, width, ...): decision t's
+    log of b slots is row t % capacity, columns :b. The capacity doubles when the oldest live episode's first
+    decision would be overwritten."""
+
+    def __init__(self, width: int, capacity: int = 32):
+        self.width, self.capacity, self.buf = width, capacity, None
+
+    def write(self, t: int, log, oldest: int) -> None:
+        if self.buf is None:
+            self.buf = jax.tree.map(lambda a: np.zeros((self.capacity, self.width) + a.shape[1:], a.dtype), log)
+        if t - oldest + 1 > self.capacity:
+            cap = max(2 * self.capacity, t - oldest + 1)
+            keep = np.arange(oldest, t)
+
+            def grow(a):
+                new = np.zeros((cap,) + a.shape[1:], a.dtype)
+                new[keep % cap] = a[keep % self.capacity]
+                return new
+
+            self.buf, self.capacity = jax.tree.map(grow, self.buf), cap
+        row = t % self.capacity
+
+        def put(r, a):
+            r[row, : a.shape[0]] = a
+
+        jax.tree.map(put, self.buf, log)
+
+    def gather(self, t_idx, s_idx):
+        """Leaves (E, S, ...) at decisions t_idx (E, S) and slots s_idx (E, S)."""
+        return jax.tree.map(lambda a: a[np.asarray(t_idx) % self.capacity, s_idx], self.buf)
+
+
+@dataclasses.dataclass
+class Finished:
+    """One finished item: its index into the items, its loop-state slice at the end (`state_slice`, leaves
+    without the batch axis) and its log rows (`StepLog`, leaves (decisions, ...))."""
+
+    item: int
+    final: LoopState
+    logs: StepLog
+
+
+def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: Sequence[Episode], items,
+                seed: int, pads, *, tail: str = "full", flush_every: int | None = None,
+                on_decision: Callable[[int, int, int], None] | None = None, stats: dict | None = None):
+    """Fly `items` (episode position, configuration, stream index) through `env.config.batch_size` slots
+    (the module docstring gives the order of work per decision). `step(eps, state, slot_config (b,),
+    slot_items (b,) item index or -1)` runs one decision of the batch and returns (state, StepLog) without
+    waiting for it. Yields lists of `Finished`, in the order the items finished (by decision, then slot),
+    every `flush_every` (default batch_size) items and at the end. `on_decision(decisions, live, finished)`
+    is called after each decision. `stats` (a dict) receives the host time per stage in seconds and counts."""
+    b_full = env.config.batch_size
+    flush_every = flush_every or b_full
+    sizes = tail_sizes(b_full, tail)
+    stats = {} if stats is None else stats
+    clock = dict.fromkeys(("wait", "refill", "tail", "dispatch", "rows", "consumer", "staging"), 0.0)
+    stats.update(seconds=clock, decisions=0, batch_sizes={})
+    n = len(items)
+    staging = Staging(env, episodes, items, pads)
+    slot_item = np.full(b_full, -1, np.int64)
+    slot_config = np.zeros(b_full, np.int32)
+    slot_start = np.zeros(b_full, np.int64)         # first decision of the slot's item
+    segments: dict[int, list[tuple[int, int]]] = {}  # item -> [(from decision, slot)], a new one per move
+
+    t0 = time.perf_counter()
+    first = list(range(min(b_full, n)))
+    rows = [staging.take(j) for j in first]
+    pad_row = rows[0].replace(real=np.False_)       # padding: the first item's episode, not real, stream 0
+    for s in range(b_full):
+        register_scene(env, episodes[items[first[s]][0] if s < len(first) else items[0][0]], s)
+    rows += [pad_row] * (b_full - len(first))
+    rng = np.array([items[j][2] for j in first] + [0] * (b_full - len(first)), np.int32)
+    slot_item[: len(first)] = first
+    slot_config[: len(first)] = [items[j][1] for j in first]
+    for s, j in enumerate(first):
+        segments[j] = [(0, s)]
+    eps = jax.device_put(stack(rows).replace(host_id=np.arange(b_full, dtype=np.int32)))
+    del rows
+    state = programs.init(eps, rng, int(seed))
+    clock["refill"] += time.perf_counter() - t0
+    queue = len(first)                               # next item to load
+    b = b_full
+    ring = LogRing(b_full)
+    finished: list[Finished] = []
+    n_finished = 0
+    t = 0                                            # the decision in flight
+    tic = time.perf_counter()
+    state, log = step(eps, state, slot_config[:b], slot_item[:b])
+    clock["dispatch"] += time.perf_counter() - tic
+    stats["batch_sizes"][b] = 1
+    while True:
+        tic = time.perf_counter()
+        host_log, small = jax.device_get((log, state_slice(state)))
+        clock["wait"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        live = slot_item[:b] >= 0
+        oldest = int(slot_start[:b][live].min())
+        done = np.flatnonzero(live & ~np.asarray(small.active) & (np.asarray(small.termination) != TERM_RUNNING))
+        done_items = slot_item[done].copy()
+        done_starts = slot_start[done].copy()
+        incoming = list(range(queue, min(queue + len(done), n)))
+        queue += len(incoming)
+        fill, empty = done[: len(incoming)], done[len(incoming):]
+        slot_item[done] = -1
+        if incoming:
+            slot_item[fill] = incoming
+            slot_config[fill] = [items[j][1] for j in incoming]
+            slot_start[fill] = t + 1
+            r = refill_bucket(len(incoming), b)
+            new_rows = [staging.take(j) for j in incoming]
+            for j, s in zip(incoming, fill):
+                register_scene(env, episodes[items[j][0]], int(s))
+                segments[j] = [(t + 1, int(s))]
+            slots = np.full(r, b, np.int32)
+            slots[: len(fill)] = fill
+            rng = np.zeros(r, np.int32)
+            rng[: len(incoming)] = [items[j][2] for j in incoming]
+            new = stack(new_rows + [new_rows[0]] * (r - len(new_rows))).replace(host_id=slots.copy())
+            eps, state = programs.refill(eps, state, slots, new, rng, int(seed))
+        if len(empty):
+            mask = np.zeros(b, bool)
+            mask[empty] = True
+            eps = programs.clear(eps, mask)
+        clock["refill"] += time.perf_counter() - tic
+        n_live = int((slot_item[:b] >= 0).sum())
+        if tail == "shrink" and queue == n and n_live:
+            target = min(s for s in sizes if s >= n_live)
+            if target < b:
+                tic = time.perf_counter()
+                keep = np.flatnonzero(slot_item[:b] >= 0)
+                filler = np.flatnonzero(slot_item[:b] < 0)[: target - len(keep)]
+                index = np.sort(np.concatenate([keep, filler]))
+                eps, state = programs.take((eps, state), index)
+                slot_item[:target], slot_item[target:] = slot_item[index], -1
+                slot_config[:target] = slot_config[index]
+                slot_start[:target] = slot_start[index]
+                for s, j in enumerate(slot_item[:target]):
+                    if j >= 0:
+                        segments[int(j)].append((t + 1, s))
+                b = target
+                clock["tail"] += time.perf_counter() - tic
+        if n_live:
+            tic = time.perf_counter()
+            state, log = step(eps, state, slot_config[:b], slot_item[:b])
+            clock["dispatch"] += time.perf_counter() - tic
+            stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
+        # ---- decision t's bookkeeping, while the device computes decision t + 1
+        tic = time.perf_counter()
+        ring.write(t, host_log, oldest)
+        if len(done):
+            lengths = t - done_starts + 1
+            width = int(lengths.max())
+            t_idx = done_starts[:, None] + np.minimum(np.arange(width)[None], lengths[:, None] - 1)
+            s_idx = np.empty_like(t_idx)
+            for e, j in enumerate(done_items):
+                for start, s in segments.pop(int(j)):
+                    s_idx[e, max(start - done_starts[e], 0):] = s
+            logs = ring.gather(t_idx, s_idx)
+            if not all(np.all(logs.active[e, : lengths[e]]) for e in range(len(done))):
+                raise RuntimeError("continuous batching lost track of an episode's decisions")
+            for e, (j, s) in enumerate(zip(done_items, done)):
+                finished.append(Finished(int(j), jax.tree.map(lambda a, s=s: a[s], small),
+                                         jax.tree.map(lambda a, e=e, m=lengths[e]: a[e, :m], logs)))
+            n_finished += len(done)
+        clock["rows"] += time.perf_counter() - tic
+        t += 1
+        stats["decisions"] = t
+        if on_decision is not None:
+            on_decision(t, n_live, n_finished)
+        if len(finished) >= flush_every or (finished and not n_live):
+            chunk, finished = finished, []
+            tic = time.perf_counter()
+            yield chunk
+            clock["consumer"] += time.perf_counter() - tic
+        if not n_live:
+            break
+        before = staging.seconds
+        staging.prefetch(range(queue, min(n, queue + max(STAGE_AHEAD, 2 * len(done)))))
+        clock["staging"] += staging.seconds - before
+    stats["staging_total"] = staging.seconds
