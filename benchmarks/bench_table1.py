@@ -5,11 +5,17 @@ Par 3, Ser 2 with the surrogate VLM and five 32^2 depth views; wall time, time t
     python benchmarks/bench_table1.py --engine mjx        # the default physics
     python benchmarks/bench_table1.py --engine rigid      # the single-rigid-body option, for comparison
     python benchmarks/bench_table1.py --episodes 64       # a quick look (first 64 of each split)
+    python benchmarks/bench_table1.py --tail full         # the baseline loop's tail (batch_size slots to the end)
+
+The persistent compilation cache is used as `ttsjax run` uses it (cli.common.setup_jax): a second run reports
+the warm-cache first decision. `--tail` is ignored by a checkout without that option, so the same script
+times an older checkout beside this one (PYTHONPATH=<old checkout> python benchmarks/bench_table1.py ...).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -21,6 +27,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 
+from ttsjax.cli.common import setup_jax  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
 
@@ -34,14 +41,18 @@ def main():
     ap.add_argument("--ser", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=None, help="first N of each split (default: all)")
     ap.add_argument("--depth-backend", default="jax")
+    ap.add_argument("--tail", default="shrink", help="full or shrink (EvalConfig.tail)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    setup_jax()
+    has_tail = "tail" in {f.name for f in dataclasses.fields(EV.EvalConfig)}
     splits = ("ts", "uo", "um")
     eps = []
     for s in splits:
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     config = EV.EvalConfig(p_max=args.par, s_max=args.ser, engine=args.engine, resolution=args.resolution,
-                           batch_size=args.batch_size, depth_backend=args.depth_backend)
+                           batch_size=args.batch_size, depth_backend=args.depth_backend,
+                           **({"tail": args.tail} if has_tail else {}))
     decisions = {"n": 0, "t": []}
 
     def progress(done, decision, active):
@@ -53,9 +64,10 @@ def main():
                       f"{time.perf_counter() - t0:.0f} s", flush=True)
 
     t0 = time.perf_counter()
+    ev = EV.Evaluator(config)
     with tempfile.TemporaryDirectory() as tmp:
         records, metrics, timing = EV.evaluate(eps, config, par=args.par, ser=args.ser, out_dir=Path(tmp) / "run",
-                                               progress=progress)
+                                               progress=progress, evaluator=ev)
     wall = time.perf_counter() - t0
     episode_decisions = sum(r.decisions for r in records)
     steady = decisions["t"][-1] - decisions["t"][0] if len(decisions["t"]) > 1 else float("nan")
@@ -65,11 +77,13 @@ def main():
         "episodes": len(eps), "splits": {s: sum(e.split == s for e in eps) for s in splits},
         "config": {"engine": args.engine, "resolution": args.resolution, "batch_size": args.batch_size,
                    "par": args.par, "ser": args.ser, "depth_backend": args.depth_backend,
+                   "tail": args.tail if has_tail else None,
                    "decision_time_s": config.decision_time, "physics_steps_per_decision":
                    round(config.decision_time / 0.01), "max_decisions": config.max_decisions},
         "wall_s": wall, "first_decision_s": timing["first_decision_s"], "batch_decisions": decisions["n"],
         "seconds_per_batch_decision_steady": steady / max(decisions["n"] - 1, 1),
         "episode_decisions": episode_decisions, "episode_decisions_per_s": episode_decisions / wall,
+        "loop_stats": json.loads(json.dumps(getattr(ev, "stats", None), default=float)),
         "metrics": {s: {k: metrics[s][k] for k in ("NE", "SR", "OSR", "SPL", "collision", "tokens")}
                     for s in splits if s in metrics},
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__},

@@ -320,3 +320,72 @@ def test_the_mujoco_depth_backend_follows_the_slot_through_refills():
     at_once, _ = outcomes(EV.Evaluator(EV.EvalConfig(**IN_LOOP, batch_size=4, depth_backend="mujoco")), few)
     refilled, _ = outcomes(EV.Evaluator(EV.EvalConfig(**IN_LOOP, batch_size=2, depth_backend="mujoco")), few)
     assert_same_outcomes(at_once, refilled)
+
+
+# ---- the background writer of a run's parts ------------------------------------------------------------------
+
+class SlowWriter:
+    """A RunWriter stand-in: append sleeps, then records the part (and its thread); fails on part `fail`."""
+
+    def __init__(self, delay=0.05, fail=None):
+        self.delay, self.fail, self.parts, self.threads = delay, fail, [], []
+
+    def append(self, records, table):
+        import threading
+        import time
+
+        time.sleep(self.delay)
+        if self.fail is not None and table == self.fail:
+            raise OSError(f"disk full at part {table}")
+        self.parts.append(table)
+        self.threads.append(threading.current_thread().name)
+
+
+def test_parts_are_written_in_order_off_the_caller_s_thread_and_reported_in_it():
+    import threading
+
+    w, reports = SlowWriter(), []
+    parts = batching.PartWriter(w, lambda n: reports.append((n, threading.current_thread().name)))
+    for k in range(4):
+        parts.put(["r"] * (k + 1), k)
+    assert len(w.parts) < 4                       # put did not wait for the writes
+    parts.finish()
+    parts.close()
+    assert w.parts == [0, 1, 2, 3] and all(t.startswith("ttsjax-writer") for t in w.threads)
+    assert reports == [(k + 1, threading.current_thread().name) for k in range(4)]
+
+
+def test_a_report_that_interrupts_stops_the_later_parts():
+    w = SlowWriter()
+
+    def interrupt(n):
+        raise KeyboardInterrupt
+
+    parts = batching.PartWriter(w, interrupt)
+    parts.put(["r"], 0)
+    parts.put(["r"], 1)                           # waits while part 0 is written
+    with pytest.raises(KeyboardInterrupt):
+        parts.finish()
+    assert parts.stopped
+    parts.put(["r"], 2)
+    parts.close()
+    assert w.parts == [0]                         # as a synchronous loop: part 1 was never produced
+
+
+def test_a_failed_append_is_raised_in_the_caller_and_stops_the_writing():
+    w, reports = SlowWriter(fail=1), []
+    parts = batching.PartWriter(w, reports.append)
+    for k in range(3):
+        parts.put(["r"], k)
+    with pytest.raises(OSError, match="part 1"):
+        parts.finish()
+    parts.close()
+    assert w.parts == [0] and reports == [1]
+
+
+def test_close_waits_for_the_part_being_written():
+    w = SlowWriter(delay=0.3)
+    parts = batching.PartWriter(w)
+    parts.put(["r"], 0)
+    parts.close()                                 # e.g. after an error elsewhere: the lock outlives the write
+    assert w.parts == [0]

@@ -1,42 +1,45 @@
 """Continuous batching for `Evaluator.run_many`, with the host out of the compiled step's way.
 
 `batch_slots` flies a queue of items (episode position, configuration index, random-stream index) through
-`batch_size` slots: a slot whose episode ends takes the next item, in queue order, the lowest slot first. Per
-decision the host does, in this order:
+`batch_size` slots: a slot whose episode ends takes the next item, in queue order, the lowest slot first (the
+baseline loop's order, so episodes end and are reported in the same order). Per decision the host does:
   1. wait for decision t and fetch, in one transfer, its `StepLog` and a slice of the loop state (every
-     `LoopState` field but the UAV state, the distance history and the key: what a record needs);
-  2. find the slots whose episode ended at t; one jitted call (`Programs.refill`) scatters the incoming items'
-     episodes into those slots, with their initial states computed inside the same program (`env.init`,
-     vmapped), and marks a slot left empty as padding (`real` False);
+     `LoopState` field but those in STATE_SKIPPED: what a record needs);
+  2. find the slots whose episode ended at t; stage the incoming episodes (`Staging`) and put them in with
+     one jitted call (`Programs.refill`: a scatter of the episodes and of their initial states, `env.init`
+     vmapped inside the same program); a slot left empty is marked as padding (`real` False);
   3. with `tail == "shrink"` and the queue empty: move the live episodes into a smaller batch (below);
-  4. dispatch decision t + 1 (JAX dispatch is asynchronous: the device computes it during steps 5-7);
-  5. copy the log into a ring buffer of the last decisions (`LogRing`), and cut the rows of the episodes
-     that ended at t out of it with one fancy index per log leaf;
+  4. dispatch decision t + 1 (JAX dispatch is asynchronous: the device computes it during steps 5-6);
+  5. copy the log into a ring buffer of the last decisions (`LogRing`) and cut the rows of the episodes that
+     ended at t out of it, one fancy index per log leaf;
   6. report progress; every `flush_every` finished items (and at the end) hand them to the consumer, which
-     builds records and may write a results part while the device computes;
-  7. stage the next queue items on the host (`Staging`), so a refill rarely waits for one.
-Nothing is read per slot from the device, and no array is updated leaf by leaf: the device sees one refill and
-one step per decision.
+     builds the records and hands a results part to the background writer (`PartWriter`).
+Nothing is read per slot from the device and no array is updated leaf by leaf: the device sees one refill
+and one step per decision. Staging is done in step 2, while the device is idle, on purpose: building an
+episode's arrays takes ~20 small eager JAX operations, which wait for the CPU client's threads while a step
+runs (measured 10-18 ms per episode during a B = 256 step against 2.5-3 ms idle, 2 cores).
 
-Staging: each episode is exactly `Environment.load`'s arrays (`episode_arrays`, padded to the run's pads),
-built once per episode position as NumPy, with `host_id` 0 (the slot sets it: the MuJoCo depth backend's
+Staging: each episode is exactly `Environment.load`'s arrays (`episode_arrays`, padded to the run's pads)
+as NumPy, built once per episode position, with `host_id` 0 (the slot sets it: the MuJoCo depth backend's
 scene table is indexed by slot, and the episode's scene is registered there when it enters a slot), and
-dropped after the last item that uses it is loaded. The code is generic over the fields of `EpisodeArrays`
-and `LoopState` (tree maps); it names only `host_id` and `real` (the slot protocol) and the three state
-fields it does not fetch.
+dropped after the last item that uses it is loaded (a sweep's configurations share it). The code is generic
+over the fields of `EpisodeArrays` and `LoopState` (tree maps); it names only `host_id` and `real` (the slot
+protocol) and the state fields it does not fetch.
 
 The tail (`EvalConfig.tail`): "full" (default, the baseline's loop) keeps `batch_size` slots until the last
-episode ends, so the few episodes still flying when the queue runs dry pay for the whole batch (its flight,
-decision and detector are vmapped and cost the same for an ended slot). "shrink": once the queue is empty,
-whenever the live episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 4**k, at least
-`TAIL_MIN`), they are gathered, in slot order, into a batch of that size (padded with ended slots), and the
-step runs at that size: compiled on first use and kept (the persistent compilation cache keeps it across
-runs). Discrete outcomes do not change; floats move by XLA's per-shape rounding, as for a batch size change
-(docs/results.md). Episodes end, and are reported, in the same order as with "full".
+episode ends, so the few episodes still flying when the queue runs dry pay for the whole batch (flight,
+decision and detector are vmapped and cost the same for an ended slot: measured at B = 256, rigid, 16²,
+a step with 4 live episodes costs 80 % of a full one). "shrink": once the queue is empty, whenever the live
+episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 4**k, at least `TAIL_MIN`), they are
+gathered, in slot order, into a batch of that size (padded with ended slots) and the step runs at that size.
+With a JAX-native proposer those sizes are compiled from the start on a background thread (`prewarm`), and
+kept (the persistent compilation cache keeps them across runs). Discrete outcomes do not change; floats move
+by XLA's per-shape rounding, as for a batch size change (docs/results.md).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from typing import Callable, Sequence
@@ -53,7 +56,6 @@ from ttsjax.world.scene import Geoms
 TAIL_FACTOR = 4      # each smaller tail size is the previous one / TAIL_FACTOR ...
 TAIL_MIN = 16        # ... and at least this many slots (below it a step costs little more than its overhead)
 REFILL_BUCKET = 4    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes)
-STAGE_AHEAD = 8      # items staged ahead of the queue head: at least this, or twice the last refill
 STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched (no record needs them)
 
 
@@ -138,10 +140,6 @@ class Staging:
             self.seconds += time.perf_counter() - t
         return self._rows[k]
 
-    def prefetch(self, js) -> None:
-        for j in js:
-            self.episode(self.items[j][0])
-
     def take(self, j: int) -> EpisodeArrays:
         k = self.items[j][0]
         row = self.episode(k)
@@ -195,13 +193,17 @@ class Finished:
 
 def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: Sequence[Episode], items,
                 seed: int, pads, *, tail: str = "full", flush_every: int | None = None,
-                on_decision: Callable[[int, int, int], None] | None = None, stats: dict | None = None):
+                on_decision: Callable[[int, int, int], None] | None = None, stats: dict | None = None,
+                prewarm: bool = False):
     """Fly `items` (episode position, configuration, stream index) through `env.config.batch_size` slots
     (the module docstring gives the order of work per decision). `step(eps, state, slot_config (b,),
     slot_items (b,) item index or -1)` runs one decision of the batch and returns (state, StepLog) without
     waiting for it. Yields lists of `Finished`, in the order the items finished (by decision, then slot),
     every `flush_every` (default batch_size) items and at the end. `on_decision(decisions, live, finished)`
-    is called after each decision. `stats` (a dict) receives the host time per stage in seconds and counts."""
+    is called after each decision. `stats` (a dict) receives the host time per stage in seconds and counts.
+    prewarm: compile `step` at the smaller tail sizes in a background thread from the start (by calling it
+    once on a gathered part of the first batch), so the tail rarely waits for a compile; only for a step
+    without side effects (a JAX-native proposer's), as the call is executed."""
     b_full = env.config.batch_size
     flush_every = flush_every or b_full
     sizes = tail_sizes(b_full, tail)
@@ -241,93 +243,165 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     state, log = step(eps, state, slot_config[:b], slot_item[:b])
     clock["dispatch"] += time.perf_counter() - tic
     stats["batch_sizes"][b] = 1
-    while True:
-        tic = time.perf_counter()
-        host_log, small = jax.device_get((log, state_slice(state)))
-        clock["wait"] += time.perf_counter() - tic
-        tic = time.perf_counter()
-        live = slot_item[:b] >= 0
-        oldest = int(slot_start[:b][live].min())
-        done = np.flatnonzero(live & ~np.asarray(small.active) & (np.asarray(small.termination) != TERM_RUNNING))
-        done_items = slot_item[done].copy()
-        done_starts = slot_start[done].copy()
-        incoming = list(range(queue, min(queue + len(done), n)))
-        queue += len(incoming)
-        fill, empty = done[: len(incoming)], done[len(incoming):]
-        slot_item[done] = -1
-        if incoming:
-            slot_item[fill] = incoming
-            slot_config[fill] = [items[j][1] for j in incoming]
-            slot_start[fill] = t + 1
-            r = refill_bucket(len(incoming), b)
-            new_rows = [staging.take(j) for j in incoming]
-            for j, s in zip(incoming, fill):
-                register_scene(env, episodes[items[j][0]], int(s))
-                segments[j] = [(t + 1, int(s))]
-            slots = np.full(r, b, np.int32)
-            slots[: len(fill)] = fill
-            rng = np.zeros(r, np.int32)
-            rng[: len(incoming)] = [items[j][2] for j in incoming]
-            new = stack(new_rows + [new_rows[0]] * (r - len(new_rows))).replace(host_id=slots.copy())
-            eps, state = programs.refill(eps, state, slots, new, rng, int(seed))
-        if len(empty):
-            mask = np.zeros(b, bool)
-            mask[empty] = True
-            eps = programs.clear(eps, mask)
-        clock["refill"] += time.perf_counter() - tic
-        n_live = int((slot_item[:b] >= 0).sum())
-        if tail == "shrink" and queue == n and n_live:
-            target = min(s for s in sizes if s >= n_live)
-            if target < b:
+    warm: dict[int, concurrent.futures.Future] = {}
+    pool = None
+    if prewarm and tail == "shrink" and len(sizes) > 1:
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
+        for size in sizes[1:]:
+            args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(), np.full(size, -1))
+            warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
+    try:
+        while True:
+            tic = time.perf_counter()
+            host_log, small = jax.device_get((log, state_slice(state)))
+            clock["wait"] += time.perf_counter() - tic
+            tic, staged = time.perf_counter(), staging.seconds
+            live = slot_item[:b] >= 0
+            oldest = int(slot_start[:b][live].min())
+            done = np.flatnonzero(live & ~np.asarray(small.active) & (np.asarray(small.termination) != TERM_RUNNING))
+            done_items = slot_item[done].copy()
+            done_starts = slot_start[done].copy()
+            incoming = list(range(queue, min(queue + len(done), n)))
+            queue += len(incoming)
+            fill, empty = done[: len(incoming)], done[len(incoming):]
+            slot_item[done] = -1
+            if incoming:
+                slot_item[fill] = incoming
+                slot_config[fill] = [items[j][1] for j in incoming]
+                slot_start[fill] = t + 1
+                r = refill_bucket(len(incoming), b)
+                new_rows = [staging.take(j) for j in incoming]
+                for j, s in zip(incoming, fill):
+                    register_scene(env, episodes[items[j][0]], int(s))
+                    segments[j] = [(t + 1, int(s))]
+                slots = np.full(r, b, np.int32)
+                slots[: len(fill)] = fill
+                rng = np.zeros(r, np.int32)
+                rng[: len(incoming)] = [items[j][2] for j in incoming]
+                new = stack(new_rows + [new_rows[0]] * (r - len(new_rows))).replace(host_id=slots.copy())
+                eps, state = programs.refill(eps, state, slots, new, rng, int(seed))
+            if len(empty):
+                mask = np.zeros(b, bool)
+                mask[empty] = True
+                eps = programs.clear(eps, mask)
+            clock["staging"] += staging.seconds - staged
+            clock["refill"] += time.perf_counter() - tic - (staging.seconds - staged)
+            n_live = int((slot_item[:b] >= 0).sum())
+            if tail == "shrink" and queue == n and n_live:
+                target = min(s for s in sizes if s >= n_live)
+                if target < b:
+                    tic = time.perf_counter()
+                    keep = np.flatnonzero(slot_item[:b] >= 0)
+                    filler = np.flatnonzero(slot_item[:b] < 0)[: target - len(keep)]
+                    index = np.sort(np.concatenate([keep, filler]))
+                    eps, state = programs.take((eps, state), index)
+                    slot_item[:target], slot_item[target:] = slot_item[index], -1
+                    slot_config[:target] = slot_config[index]
+                    slot_start[:target] = slot_start[index]
+                    for s, j in enumerate(slot_item[:target]):
+                        if j >= 0:
+                            segments[int(j)].append((t + 1, s))
+                    b = target
+                    clock["tail"] += time.perf_counter() - tic
+            if n_live:
                 tic = time.perf_counter()
-                keep = np.flatnonzero(slot_item[:b] >= 0)
-                filler = np.flatnonzero(slot_item[:b] < 0)[: target - len(keep)]
-                index = np.sort(np.concatenate([keep, filler]))
-                eps, state = programs.take((eps, state), index)
-                slot_item[:target], slot_item[target:] = slot_item[index], -1
-                slot_config[:target] = slot_config[index]
-                slot_start[:target] = slot_start[index]
-                for s, j in enumerate(slot_item[:target]):
-                    if j >= 0:
-                        segments[int(j)].append((t + 1, s))
-                b = target
-                clock["tail"] += time.perf_counter() - tic
-        if n_live:
+                state, log = step(eps, state, slot_config[:b], slot_item[:b])
+                clock["dispatch"] += time.perf_counter() - tic
+                stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
+            # ---- decision t's bookkeeping, while the device computes decision t + 1
             tic = time.perf_counter()
-            state, log = step(eps, state, slot_config[:b], slot_item[:b])
-            clock["dispatch"] += time.perf_counter() - tic
-            stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
-        # ---- decision t's bookkeeping, while the device computes decision t + 1
-        tic = time.perf_counter()
-        ring.write(t, host_log, oldest)
-        if len(done):
-            lengths = t - done_starts + 1
-            width = int(lengths.max())
-            t_idx = done_starts[:, None] + np.minimum(np.arange(width)[None], lengths[:, None] - 1)
-            s_idx = np.empty_like(t_idx)
-            for e, j in enumerate(done_items):
-                for start, s in segments.pop(int(j)):
-                    s_idx[e, max(start - done_starts[e], 0):] = s
-            logs = ring.gather(t_idx, s_idx)
-            if not all(np.all(logs.active[e, : lengths[e]]) for e in range(len(done))):
-                raise RuntimeError("continuous batching lost track of an episode's decisions")
-            for e, (j, s) in enumerate(zip(done_items, done)):
-                finished.append(Finished(int(j), jax.tree.map(lambda a, s=s: a[s], small),
-                                         jax.tree.map(lambda a, e=e, m=lengths[e]: a[e, :m], logs)))
-            n_finished += len(done)
-        clock["rows"] += time.perf_counter() - tic
-        t += 1
-        stats["decisions"] = t
-        if on_decision is not None:
-            on_decision(t, n_live, n_finished)
-        if len(finished) >= flush_every or (finished and not n_live):
-            chunk, finished = finished, []
-            tic = time.perf_counter()
-            yield chunk
-            clock["consumer"] += time.perf_counter() - tic
-        if not n_live:
-            break
-        before = staging.seconds
-        staging.prefetch(range(queue, min(n, queue + max(STAGE_AHEAD, 2 * len(done)))))
-        clock["staging"] += staging.seconds - before
-    stats["staging_total"] = staging.seconds
+            ring.write(t, host_log, oldest)
+            if len(done):
+                lengths = t - done_starts + 1
+                width = int(lengths.max())
+                t_idx = done_starts[:, None] + np.minimum(np.arange(width)[None], lengths[:, None] - 1)
+                s_idx = np.empty_like(t_idx)
+                for e, j in enumerate(done_items):
+                    for start, s in segments.pop(int(j)):
+                        s_idx[e, max(start - done_starts[e], 0):] = s
+                logs = ring.gather(t_idx, s_idx)
+                if not all(np.all(logs.active[e, : lengths[e]]) for e in range(len(done))):
+                    raise RuntimeError("continuous batching lost track of an episode's decisions")
+                for e, (j, s) in enumerate(zip(done_items, done)):
+                    finished.append(Finished(int(j), jax.tree.map(lambda a, s=s: a[s], small),
+                                             jax.tree.map(lambda a, e=e, m=lengths[e]: a[e, :m], logs)))
+                n_finished += len(done)
+            clock["rows"] += time.perf_counter() - tic
+            t += 1
+            stats["decisions"] = t
+            if on_decision is not None:
+                on_decision(t, n_live, n_finished)
+            if len(finished) >= flush_every or (finished and not n_live):
+                chunk, finished = finished, []
+                tic = time.perf_counter()
+                yield chunk
+                clock["consumer"] += time.perf_counter() - tic
+            if not n_live:
+                break
+        stats["staging_total"] = staging.seconds
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
+class PartWriter:
+    """Writes the parts of a run (`RunWriter.append(records, table)`) on one background thread, so writing a
+    part, and the consolidation after it, overlaps the next decisions instead of delaying them. One part is
+    written at a time, in order; parts handed over meanwhile wait here. `on_written(n)` (the run's progress
+    report of a committed part of n episodes) runs in the caller's thread, from `poll`, once the part is
+    committed. The results folder ends up as with synchronous writing:
+      - an error of `append` or of `on_written` (e.g. a progress callback that interrupts the run) stops the
+        writing: later parts are not written (a synchronous loop would not have produced them yet) and the
+        error is raised in the caller;
+      - `finish()` writes every waiting part (at the end of a run, and when the run is interrupted from
+        elsewhere: every part handed over before the interruption is committed, as before);
+      - `close()` waits for the part being written, so the folder's lock outlives every write.
+    A kill -9 loses the parts not yet committed, as it loses the batch being written synchronously; the
+    commit protocol (ttsjax.evaluation.results) makes the folder consistent either way."""
+
+    def __init__(self, writer, on_written: Callable[[int], None] | None = None):
+        self._writer, self._on_written = writer, on_written
+        self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-writer")
+        self._waiting: list[tuple] = []
+        self._inflight = None
+        self.stopped = False
+        self.seconds_waited = 0.0
+
+    def put(self, records, table) -> None:
+        if not self.stopped:
+            self._waiting.append((records, table))
+            self.poll()
+
+    def poll(self, block: bool = False) -> None:
+        """Report committed parts and start the next one; block: until nothing waits."""
+        while not self.stopped:
+            if self._inflight is not None:
+                fut, n = self._inflight
+                if not (block or fut.done()):
+                    return
+                tic = time.perf_counter()
+                try:
+                    fut.result()
+                    self._inflight = None
+                    if self._on_written is not None:
+                        self._on_written(n)
+                except BaseException:
+                    self._inflight, self.stopped = None, True
+                    raise
+                finally:
+                    self.seconds_waited += time.perf_counter() - tic
+            if not self._waiting:
+                return
+            records, table = self._waiting.pop(0)
+            self._inflight = (self._pool.submit(self._writer.append, records, table), len(records))
+
+    def finish(self) -> None:
+        self.poll(block=True)
+
+    def close(self) -> None:
+        """Waits for the part being written (without reporting it) and stops the thread; idempotent."""
+        if self._inflight is not None:
+            concurrent.futures.wait([self._inflight[0]])
+            self._inflight = None
+        self._waiting.clear()
+        self._pool.shutdown(wait=True)

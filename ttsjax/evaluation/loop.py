@@ -155,7 +155,7 @@ class Evaluator:
         self.stats = {}
         for chunk in batching.batch_slots(self.env, self._programs, step, episodes, items, seed, pads,
                                           tail=self.config.tail, flush_every=flush_every, on_decision=on_decision,
-                                          stats=self.stats):
+                                          stats=self.stats, prewarm=self.proposer.jax_native):
             tic = time.perf_counter()
             for c in sorted({items[f.item][1] for f in chunk}):
                 mine = [f for f in chunk if items[f.item][1] == c]
@@ -231,6 +231,15 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
     all_records: list[M.EpisodeRecord] = []
     t0 = time.perf_counter()
     first_decision_s = None
+    written = len(episodes) - len(todo)   # episodes committed, those of an earlier (resumed) run included
+
+    def on_written(n):
+        nonlocal written
+        written += n
+        if progress:
+            progress(written, None, None)
+
+    parts = batching.PartWriter(writer, on_written) if writer is not None else None
 
     def on_decision(d, active, finished):
         nonlocal first_decision_s
@@ -238,20 +247,30 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
             first_decision_s = time.perf_counter() - t0
         if progress:  # episodes finished so far, those of an earlier (resumed) run included
             progress(len(episodes) - len(todo) + finished, d, active)
+        if parts is not None:
+            parts.poll()
 
     try:
         for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
             all_records += records
-            if writer is not None:
-                writer.append(records, table)
-            if progress:
-                progress(len(episodes) - len(todo) + len(all_records), None, None)
+            if parts is not None:   # written on a background thread; on_written reports it once committed
+                parts.put(records, table)
+            else:
+                on_written(len(records))
+        if parts is not None:
+            parts.finish()
         wall = time.perf_counter() - t0
         if writer is not None:
             metrics = writer.finalize()
         else:
             metrics = M.compute_metrics(all_records) if all_records else {}
     finally:
+        if parts is not None:
+            try:
+                if not parts.stopped:   # interrupted from elsewhere: commit what was finished, as before
+                    parts.finish()
+            finally:
+                parts.close()
         if writer is not None:  # interrupted: unlock the folder, keep its committed parts for --resume
             writer.close()
     all_records.sort(key=lambda r: index[r.episode_id])

@@ -9,12 +9,14 @@ Unknown names raise a KeyError that lists the valid ones.
 
 from __future__ import annotations
 
-from ttsjax.policy.learned.proposer import CMAProposer
 from ttsjax.policy.proposers import FixedActionProposer, RandomProposer, StraightToGoal, SurrogateVLM
 
 
 def _cma(greedy: bool):
     def make(**kwargs):
+        # imported here: the learned policy's training stack (optax) is not needed before a CMA run
+        from ttsjax.policy.learned.proposer import CMAProposer
+
         return CMAProposer(greedy=greedy, **kwargs)
 
     return make

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from ttsjax.world import scene as sc
+
+if TYPE_CHECKING:  # scipy is imported where a graph is built (planning), not when episodes are loaded
+    from scipy.sparse import csr_matrix
 
 UAV_RADIUS = 0.3
 
@@ -222,6 +224,8 @@ def free_mask(grid: HeightGrid, cruise_alt: float, vertical_margin: float) -> np
 
 def grid_graph(free: np.ndarray, cell: float) -> csr_matrix:
     """Sparse 8-connected graph of free cells (diagonals need both side cells free), weights in metres."""
+    from scipy.sparse import csr_matrix
+
     ny, nx = free.shape
     idx = np.arange(ny * nx).reshape(ny, nx)
     rows, cols, wts = [], [], []
@@ -272,6 +276,8 @@ def distance_field(
     graph: csr_matrix | None = None,
 ) -> DistanceField:
     """Dijkstra from the goal over the cells free at `cruise_alt`, up to `limit` metres of path."""
+    from scipy.sparse.csgraph import dijkstra
+
     free = free_mask(grid, cruise_alt, vertical_margin)
     rc = grid.to_cell(goal_xy)
     ny, nx = free.shape
