@@ -46,8 +46,9 @@ def env():
 # ---- the pieces -----------------------------------------------------------------------------------------
 
 def test_tail_sizes_and_refill_buckets():
-    assert batching.tail_sizes(256, "shrink") == (256, 64, 16)
-    assert batching.tail_sizes(100, "shrink") == (100, 25)
+    assert batching.tail_sizes(256, "shrink") == (256, 128, 64, 32, 16)
+    assert batching.tail_sizes(100, "shrink") == (100, 50, 25)
+    assert batching.tail_sizes(64, "shrink") == (64, 32, 16)
     assert batching.tail_sizes(24, "shrink") == (24,)          # the default run (24 episodes): no tail
     assert batching.tail_sizes(256, "full") == (256,)
     with pytest.raises(ValueError, match="tail mode"):
@@ -183,8 +184,8 @@ def scripted_step(lengths):
 
 @pytest.mark.parametrize("b_full, tail, tail_min, flush_every, n_items", [
     (4, "full", 16, 3, 11),
-    (4, "shrink", 1, 3, 11),      # sizes 4, 1
-    (8, "shrink", 2, 4, 13),      # sizes 8, 2
+    (4, "shrink", 1, 3, 11),      # sizes 4, 2, 1
+    (8, "shrink", 2, 4, 13),      # sizes 8, 4, 2
     (8, "shrink", 2, 50, 5),      # fewer items than slots: padding slots, one flush at the end
 ])
 def test_batch_slots_matches_the_plain_loop(monkeypatch, eps, b_full, tail, tail_min, flush_every, n_items):
@@ -251,7 +252,7 @@ IN_LOOP = dict(proposer="surrogate", p_max=3, s_max=1, engine="rigid", resolutio
 
 
 def test_the_shrinking_tail_keeps_outcomes_and_order(monkeypatch):
-    monkeypatch.setattr(batching, "TAIL_MIN", 1)                # batch 4: sizes 4, 1
+    monkeypatch.setattr(batching, "TAIL_MIN", 1)                # batch 4: sizes 4, 2, 1
     eps = episodes.load_split("ci_ts")
     full = EV.Evaluator(EV.EvalConfig(**EVALUATE, batch_size=4))
     shrink = EV.Evaluator(EV.EvalConfig(**EVALUATE, batch_size=4, tail="shrink"))
@@ -259,7 +260,7 @@ def test_the_shrinking_tail_keeps_outcomes_and_order(monkeypatch):
     b, order_b = outcomes(shrink, eps)
     assert_same_outcomes(a, b)
     assert order_a == order_b                                   # episodes end, and are reported, in one order
-    assert set(shrink.stats["batch_sizes"]) == {4, 1} and set(full.stats["batch_sizes"]) == {4}
+    assert set(shrink.stats["batch_sizes"]) > {4} and set(full.stats["batch_sizes"]) == {4}
     assert full.stats["decisions"] == shrink.stats["decisions"]
 
 
@@ -296,7 +297,7 @@ def test_a_host_proposer_sees_each_slot_s_episode_through_refills_and_the_tail(m
     """Every (episode id, position) the host proposer is shown is that episode's position at that decision
     (its record's path), through refills and the tail's move to a smaller batch."""
     monkeypatch.setattr(batching, "TAIL_MIN", 1)
-    monkeypatch.setattr(batching, "TAIL_FACTOR", 2)              # batch 2: sizes 2, 1
+    monkeypatch.setattr(batching, "TAIL_FACTOR", 2)              # batch 2: sizes 2, 1 (the default factor)
     few = episodes.load_split("ci_ts")[:4]
     host = ScriptedHost(down=[few[0].episode_id])               # ends first: the others end at different times
     ev = EV.Evaluator(EV.EvalConfig(**HOST, batch_size=2, tail="shrink"), host_proposer=host)

@@ -30,7 +30,7 @@ The tail (`EvalConfig.tail`): "full" (default, the baseline's loop) keeps `batch
 episode ends, so the few episodes still flying when the queue runs dry pay for the whole batch (flight,
 decision and detector are vmapped and cost the same for an ended slot: measured at B = 256, rigid, 16²,
 a step with 4 live episodes costs 80 % of a full one). "shrink": once the queue is empty, whenever the live
-episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 4**k, at least `TAIL_MIN`), they are
+episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 2**k, at least `TAIL_MIN`), they are
 gathered, in slot order, into a batch of that size (padded with ended slots) and the step runs at that size.
 With a JAX-native proposer those sizes are compiled from the start on a background thread (`prewarm`), and
 kept (the persistent compilation cache keeps them across runs). Discrete outcomes do not change; floats move
@@ -53,7 +53,7 @@ from ttsjax.world import maps
 from ttsjax.world.episodes import Episode
 from ttsjax.world.scene import Geoms
 
-TAIL_FACTOR = 4      # each smaller tail size is the previous one / TAIL_FACTOR ...
+TAIL_FACTOR = 2      # each smaller tail size is the previous one / TAIL_FACTOR ...
 TAIL_MIN = 16        # ... and at least this many slots (below it a step costs little more than its overhead)
 REFILL_BUCKET = 4    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes)
 STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched (no record needs them)
@@ -61,7 +61,10 @@ STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched 
 
 def tail_sizes(batch_size: int, tail: str = "shrink") -> tuple[int, ...]:
     """The static batch sizes a run may use, largest first: (batch_size,) for tail "full"; for "shrink" also
-    batch_size // 4, // 16, ... while at least TAIL_MIN (batch 256: 256, 64, 16; batch 24: 24 only)."""
+    batch_size // 2, // 4, ... while at least TAIL_MIN (batch 256: 256, 128, 64, 32, 16; batch 24: 24 only).
+    Halving (not quartering) measured better: a simulation of 768 ts episodes at B = 256 with a step cost
+    linear in B spends 1.13x the ideal device time with halving, 1.24x with quartering, 1.96x without a tail
+    (3,005 episodes: 1.03x, 1.06x, 1.24x); each size is one more compile, done in the background."""
     if tail not in TAIL_MODES:
         raise ValueError(f"unknown tail mode {tail!r}; valid: {TAIL_MODES}")
     sizes = [int(batch_size)]

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 from typing import Callable, Sequence
 
 import jax
@@ -35,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
-from ttsjax.evaluation import batching
+from ttsjax.evaluation import aot, batching
 from ttsjax.evaluation import metrics as M
 from ttsjax.evaluation import results as R
 from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_arrays  # noqa: F401
@@ -66,10 +67,22 @@ class Evaluator:
         # Jitted once per evaluator: observe / act for a host proposer's step, step for a JAX-native one.
         self.observe = jax.jit(self.env.observe)
         self.act = jax.jit(self.env.act)
-        self.step = jax.jit(self.step_batch)
+        self.step = aot.StoredStep(jax.jit(self.step_batch), *self._stored_step_place())
         self._select = pipeline.make_select(self.pipe)
         self._programs = batching.Programs(self.env)    # the loop's jitted refill / init / tail gather
         self.stats: dict = {}                            # host time by stage of the last run_many (batching)
+
+    def _stored_step_place(self):
+        """(folder, salt) of the stored step (`ttsjax.evaluation.aot`): beside the persistent compilation cache,
+        for a pure JAX step whose proposer has only plain settings; (None, "") otherwise (plain jit)."""
+        folder = jax.config.jax_compilation_cache_dir
+        if not folder or not self.proposer.jax_native or self.config.depth_backend != "jax":
+            return None, ""
+        if not all(v is None or isinstance(v, (bool, int, float, str)) for v in vars(self.proposer).values()):
+            return None, ""
+        return Path(folder) / "ttsjax-steps", aot.environment_salt(
+            "Evaluator.step_batch", repr(self.config), repr(self.quad), type(self.proposer).__qualname__,
+            sorted(vars(self.proposer).items()))
 
     def default_params(self, par: int | None = None, ser: int | None = None) -> EvalParams:
         par = self.config.p_max if par is None else par

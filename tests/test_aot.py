@@ -1,0 +1,95 @@
+"""The stored decision step (`ttsjax.evaluation.aot.StoredStep`): exported once per signature, loaded by a new
+instance (a new process) without tracing, with the jitted function's results bit for bit; a new salt or a new
+signature exports again; a torn artifact is rewritten; the evaluator stores only pure JAX steps."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from ttsjax.evaluation import aot
+from ttsjax.evaluation import loop as EV
+from ttsjax.world import episodes
+
+
+@struct.dataclass
+class Pair:
+    a: jax.Array
+    b: jax.Array
+
+
+def toy(p: Pair, w):
+    """A pytree in, a pytree out, reductions and a loop (rounding-sensitive)."""
+    x = jax.lax.fori_loop(0, 5, lambda i, x: jnp.sin(x) * w + jnp.sum(p.b) / (i + 1), p.a)
+    return {"x": x, "pair": Pair(a=jnp.cumsum(x), b=p.b @ p.b.T)}, jnp.linalg.norm(x)
+
+
+def same(a, b) -> bool:
+    return jax.tree.structure(a) == jax.tree.structure(b) and all(
+        np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+@pytest.fixture()
+def args():
+    rs = np.random.default_rng(0)
+    return Pair(a=rs.normal(size=(7,)).astype(np.float32), b=rs.normal(size=(3, 4)).astype(np.float32)), \
+        np.float32(0.7)
+
+
+def test_export_then_load_gives_the_jitted_results(tmp_path, args):
+    want = jax.jit(toy)(*args)
+    first = aot.StoredStep(jax.jit(toy), tmp_path, "salt")
+    assert same(first(*args), want) and first.stats == {"loaded": 0, "exported": 1}
+    assert same(first(*args), want) and first.stats == {"loaded": 0, "exported": 1}   # kept in memory
+    files = list(tmp_path.glob(f"*{aot.SUFFIX}"))
+    assert len(files) == 1
+    second = aot.StoredStep(jax.jit(lambda *a: pytest.fail("traced the function")), tmp_path, "salt")
+    assert same(second(*args), want) and second.stats == {"loaded": 1, "exported": 0}
+
+
+def test_a_new_salt_or_signature_exports_again_and_a_torn_file_is_rewritten(tmp_path, args):
+    aot.StoredStep(jax.jit(toy), tmp_path, "salt")(*args)
+    other = aot.StoredStep(jax.jit(toy), tmp_path, "other code")
+    other(*args)
+    longer = (args[0].replace(a=np.zeros(9, np.float32)), args[1])
+    other(*longer)
+    assert other.stats == {"loaded": 0, "exported": 2} and len(list(tmp_path.glob(f"*{aot.SUFFIX}"))) == 3
+    for f in tmp_path.glob(f"*{aot.SUFFIX}"):
+        f.write_bytes(f.read_bytes()[:50])
+    again = aot.StoredStep(jax.jit(toy), tmp_path, "salt")
+    assert same(again(*args), jax.jit(toy)(*args)) and again.stats == {"loaded": 0, "exported": 1}
+    assert aot.StoredStep(jax.jit(toy), tmp_path, "salt")(*args) is not None
+
+
+def test_no_folder_is_the_plain_jit(args):
+    step = aot.StoredStep(jax.jit(toy), None, "")
+    assert same(step(*args), jax.jit(toy)(*args)) and step.stats == {"loaded": 0, "exported": 0}
+
+
+def test_the_package_digest_covers_the_code():
+    d = aot.package_digest()
+    assert len(d) == 64 and d == aot.package_digest()
+    assert aot.environment_salt("x") != aot.environment_salt("y")
+
+
+def test_the_evaluator_stores_pure_jax_steps_only():
+    folder = jax.config.jax_compilation_cache_dir         # conftest: the session's temporary cache
+    assert folder
+    cfg = dict(proposer="surrogate", p_max=1, s_max=1, engine="rigid", resolution=8, max_decisions=2,
+               batch_size=2, decision_time=1.0)
+    ev = EV.Evaluator(EV.EvalConfig(**cfg))
+    assert ev.step.folder == Path(folder) / "ttsjax-steps"
+    assert EV.Evaluator(EV.EvalConfig(**cfg, depth_backend="mujoco")).step.folder is None
+    assert EV.Evaluator(EV.EvalConfig(**{**cfg, "proposer": "cma"})).step.folder is None
+    assert EV.Evaluator(EV.EvalConfig(**{**cfg, "resolution": 16})).step.salt != ev.step.salt
+    # the stored step's decisions are the plain jit's, bit for bit
+    eps = episodes.load_split("ci_ts")[:2]
+    stored = [r.path for rs, _ in ev.run(eps, ev.default_params()) for r in rs]
+    assert ev.step.stats["exported"] + ev.step.stats["loaded"] == 1
+    plain = EV.Evaluator(EV.EvalConfig(**cfg))
+    plain.step = aot.StoredStep(jax.jit(plain.step_batch), None, "")
+    want = [r.path for rs, _ in plain.run(eps, plain.default_params()) for r in rs]
+    assert len(stored) == 2 and all(np.array_equal(a, b) for a, b in zip(stored, want))

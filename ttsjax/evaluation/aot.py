@@ -1,0 +1,107 @@
+"""The decision step kept on disk as a serialized `jax.export` artifact, so a new process skips tracing and
+lowering it: with a warm compilation cache those are most of the first decision (measured 2.5 s tracing and
+1.0 s lowering of the default MJX step against 0.8 s loading the compiled program, 2 cores).
+
+`StoredStep(jitted, folder, salt)` is called like the jitted function. Per call signature (the arguments'
+tree structure, shapes, dtypes and weak types) it looks for `folder/<key>.jaxexport`: found, it loads the
+`jax.export.Exported` (pickled, less its vjp builder: `jax.export.serialize` needs the flatbuffers package)
+and calls it, jitted (XLA compiles the module once, through the persistent cache like any program); missing,
+it exports the function (one trace), writes the artifact atomically and uses it. The key
+hashes `salt` and the signature; the evaluator's salt holds everything else the trace depends on: the digest
+of every file of the ttsjax package (`package_digest`), the jax, jaxlib and mujoco versions, the backend,
+the x64 flag, the static config, the quadrotor and the proposer's settings. Only pure JAX steps are stored
+(no host callback: not a host proposer, not the MuJoCo depth backend). A stored artifact that cannot be
+read is ignored and rewritten. Results are those of the jitted step (tests/test_aot.py compares them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import pickle
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ttsjax.world.files import atomic_write
+
+SUFFIX = ".jaxexport"
+
+
+@functools.lru_cache(maxsize=1)
+def package_digest() -> str:
+    """sha256 of every file of the installed ttsjax package (relative path and bytes), bytecode excluded."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and "__pycache__" not in p.parts and p.suffix != ".pyc":
+            h.update(p.relative_to(root).as_posix().encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def environment_salt(*parts) -> str:
+    """What, besides the code and the arguments, a trace depends on, as one string."""
+    import jaxlib
+    import mujoco
+
+    return repr((package_digest(), jax.__version__, jaxlib.__version__, mujoco.__version__, jax.default_backend(),
+                 bool(jax.config.jax_enable_x64), *parts))
+
+
+def _signature(leaves) -> tuple:
+    return tuple((tuple(np.shape(x)), str(np.asarray(x).dtype if not hasattr(x, "dtype") else x.dtype),
+                  bool(getattr(x, "weak_type", False))) for x in leaves)
+
+
+class StoredStep:
+    """`jitted` through serialized exports in `folder` (see the module docstring); `folder` None: plain jit.
+    `stats` counts {"loaded", "exported"} artifacts."""
+
+    def __init__(self, jitted, folder, salt: str):
+        self.jitted, self.salt = jitted, salt
+        self.folder = Path(folder) if folder is not None else None
+        self._calls: dict = {}
+        self.stats = {"loaded": 0, "exported": 0}
+
+    def __call__(self, *args):
+        if self.folder is None:
+            return self.jitted(*args)
+        leaves, tree = jax.tree.flatten(args)
+        sig = (tree, _signature(leaves))
+        entry = self._calls.get(sig)
+        if entry is None:
+            entry = self._calls[sig] = self._load_or_export(tree, leaves, sig)
+        call, _ = entry
+        return call(*args)
+
+    def _path(self, sig) -> Path:
+        key = hashlib.sha256(repr((self.salt, str(sig[0]), sig[1])).encode()).hexdigest()[:32]
+        return self.folder / f"{key}{SUFFIX}"
+
+    def _load_or_export(self, tree, leaves, sig):
+        path = self._path(sig)
+        if path.exists():
+            try:
+                exported = pickle.loads(path.read_bytes())
+                if not isinstance(exported, jax.export.Exported):
+                    raise TypeError(type(exported))
+                self.stats["loaded"] += 1
+                return jax.jit(exported.call), exported.out_tree
+            except Exception:  # noqa: BLE001 - a torn or foreign file: export again below
+                pass
+        specs = [jax.ShapeDtypeStruct(np.shape(x), x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype,
+                                      weak_type=bool(getattr(x, "weak_type", False))) for x in leaves]
+        exported = jax.export.export(self.jitted)(*jax.tree.unflatten(tree, specs))
+        try:
+            # Exported is a dataclass; its vjp builder (a local function, for differentiation, not used here)
+            # is what pickle cannot take. jax.export.serialize would need the flatbuffers package.
+            data = pickle.dumps(dataclasses.replace(exported, _get_vjp=None))
+        except Exception:  # noqa: BLE001 - another jax: keep the export in memory only
+            data = None
+        if data is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, lambda tmp: tmp.write_bytes(data))
+        self.stats["exported"] += 1
+        return jax.jit(exported.call), exported.out_tree
