@@ -78,8 +78,9 @@ def test_the_package_digest_covers_the_code():
 def test_the_evaluator_stores_pure_jax_steps_only():
     folder = jax.config.jax_compilation_cache_dir         # conftest: the session's temporary cache
     assert folder
-    cfg = dict(proposer="surrogate", p_max=1, s_max=1, engine="rigid", resolution=8, max_decisions=2,
-               batch_size=2, decision_time=1.0)
+    # tests/test_batch_invariance.py's configuration at batch 1: its stored step is shared in a test session
+    cfg = dict(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12,
+               decision_time=3.0, batch_size=1)
     ev = EV.Evaluator(EV.EvalConfig(**cfg))
     assert ev.step.folder == Path(folder) / "ttsjax-steps"
     assert EV.Evaluator(EV.EvalConfig(**cfg, depth_backend="mujoco")).step.folder is None
@@ -87,7 +88,7 @@ def test_the_evaluator_stores_pure_jax_steps_only():
     assert EV.Evaluator(EV.EvalConfig(**{**cfg, "resolution": 16})).step.salt != ev.step.salt
     # the stored step's decisions are the plain jit's, bit for bit
     eps = episodes.load_split("ci_ts")[:2]
-    stored = [r.path for rs, _ in ev.run(eps, ev.default_params()) for r in rs]
+    stored = [r.path for rs, _ in ev.run(eps, ev.default_params()) for r in rs]   # batch 1: refills, no tail
     assert ev.step.stats["exported"] + ev.step.stats["loaded"] == 1
     plain = EV.Evaluator(EV.EvalConfig(**cfg))
     plain.step = aot.StoredStep(jax.jit(plain.step_batch), None, "")

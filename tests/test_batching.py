@@ -252,7 +252,8 @@ IN_LOOP = dict(proposer="surrogate", p_max=3, s_max=1, engine="rigid", resolutio
 
 
 def test_the_shrinking_tail_keeps_outcomes_and_order(monkeypatch):
-    monkeypatch.setattr(batching, "TAIL_MIN", 1)                # batch 4: sizes 4, 2, 1
+    monkeypatch.setattr(batching, "TAIL_MIN", 1)
+    monkeypatch.setattr(batching, "TAIL_FACTOR", 4)              # batch 4: sizes 4, 1 (1: test_batch_invariance's)
     eps = episodes.load_split("ci_ts")
     full = EV.Evaluator(EV.EvalConfig(**EVALUATE, batch_size=4))
     shrink = EV.Evaluator(EV.EvalConfig(**EVALUATE, batch_size=4, tail="shrink"))
@@ -260,7 +261,7 @@ def test_the_shrinking_tail_keeps_outcomes_and_order(monkeypatch):
     b, order_b = outcomes(shrink, eps)
     assert_same_outcomes(a, b)
     assert order_a == order_b                                   # episodes end, and are reported, in one order
-    assert set(shrink.stats["batch_sizes"]) > {4} and set(full.stats["batch_sizes"]) == {4}
+    assert set(shrink.stats["batch_sizes"]) == {4, 1} and set(full.stats["batch_sizes"]) == {4}
     assert full.stats["decisions"] == shrink.stats["decisions"]
 
 
