@@ -62,7 +62,7 @@ STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched 
 def tail_sizes(batch_size: int, tail: str = "shrink") -> tuple[int, ...]:
     """The static batch sizes a run may use, largest first: (batch_size,) for tail "full"; for "shrink" also
     batch_size // 2, // 4, ... while at least TAIL_MIN (batch 256: 256, 128, 64, 32, 16; batch 24: 24 only).
-    Halving (not quartering) measured better: a simulation of 768 ts episodes at B = 256 with a step cost
+    Halving (not quartering) measured better (benchmarks/sim_tail.py): 768 ts episodes at B = 256 with a step cost
     linear in B spends 1.13x the ideal device time with halving, 1.24x with quartering, 1.96x without a tail
     (3,005 episodes: 1.03x, 1.06x, 1.24x); each size is one more compile, done in the background."""
     if tail not in TAIL_MODES:

@@ -141,7 +141,11 @@ class Evaluator:
         configuration-major, the stream index being the episode position (common random numbers: every
         configuration sees the same draws). Slots are filled from `items` in order, and each slot runs its
         own configuration (per-slot parameters). Yields (config index, EpisodeRecords, decisions table) for
-        the items finished since the last yield, every `flush_every` (default batch_size) items."""
+        the items finished since the last yield, every `flush_every` (default batch_size) items. The host side
+        (staging, one jitted refill per decision, the tail under `EvalConfig.tail`) is
+        `ttsjax.evaluation.batching.batch_slots`; afterwards `self.stats` holds its host time per stage
+        (seconds: wait, refill, staging, tail, dispatch, rows, consumer, records) and the decisions run at
+        each batch size."""
         episodes = list(episodes)
         params = list(params)
         if items is None:
