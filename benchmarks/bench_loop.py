@@ -10,7 +10,9 @@ step), their ratio, and where the loop's host time goes, for each engine. Writes
 Each repeat times the fused step (median of --step-repeats calls) and then one whole loop run, so every ratio
 compares two numbers measured side by side; the figures reported are the medians over repeats. The first loop
 run (compiles included: the step at every tail size, the refill) is reported apart and not in the medians.
-Stage breakdown (seconds, from `Evaluator.stats`; the loop's own clock, `ttsjax.evaluation.batching`): wait =
+loop_full_batch_step_s: the median time of the loop's own decisions with every slot live (mid-flight poses),
+beside the fused step's time on start poses. Stage breakdown (seconds, from `Evaluator.stats`: the loop's own
+clock, `ttsjax.evaluation.batching`): wait =
 blocked on the device; refill, tail, dispatch, rows, staging = host work; consumer = the records and the
 results writer while the device computes the next decision. Runs with the code on PYTHONPATH, so the same
 script measures an older checkout (its loop has no stage clock and no tail option: those fields are null).
@@ -110,9 +112,15 @@ def main():
             if stats:
                 sec = stats["seconds"]
                 rep["host_s"] = wall - sec["wait"]
+                full = [x[2] for x in stats.get("trace", [])[1:] if x[0] == b and x[1] == b]
+                # the loop's own full-batch steps (mid-flight, all slots live): against the fused step's
+                # start-pose batch, what the loop's steps cost
+                rep["loop_full_batch_step_s"] = float(np.median(full)) if full else None
+                stats.pop("trace", None)
             reps.append(rep)
             print(f"{engine} repeat {r}: loop {rep['loop_rate']:.1f}/s, fused step {rep['fused_rate']:.1f}/s, "
-                  f"ratio {rep['ratio']:.2f}" + (f"; stages {json.dumps({k: round(v, 2) for k, v in sec.items()})}"
+                  f"ratio {rep['ratio']:.2f}" + (f"; loop full-batch step {rep['loop_full_batch_step_s']} s, "
+                                                  f"stages {json.dumps({k: round(v, 2) for k, v in sec.items()})}"
                                                   f", batch sizes {stats['batch_sizes']}" if stats else ""),
                   flush=True)
         med = lambda key: float(np.median([x[key] for x in reps]))  # noqa: E731

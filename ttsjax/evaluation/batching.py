@@ -203,7 +203,9 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     slot_items (b,) item index or -1)` runs one decision of the batch and returns (state, StepLog) without
     waiting for it. Yields lists of `Finished`, in the order the items finished (by decision, then slot),
     every `flush_every` (default batch_size) items and at the end. `on_decision(decisions, live, finished)`
-    is called after each decision. `stats` (a dict) receives the host time per stage in seconds and counts.
+    is called after each decision. `stats` (a dict) receives the host time per stage in seconds, the
+    decisions run at each batch size, and a trace: per decision (batch size, live episodes, seconds from its
+    dispatch to its result: the device's time for it, plus any host work that outlasted it).
     prewarm: compile `step` at the smaller tail sizes in a background thread from the start (by calling it
     once on a gathered part of the first batch), so the tail rarely waits for a compile; only for a step
     without side effects (a JAX-native proposer's), as the call is executed."""
@@ -244,8 +246,11 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     t = 0                                            # the decision in flight
     tic = time.perf_counter()
     state, log = step(eps, state, slot_config[:b], slot_item[:b])
-    clock["dispatch"] += time.perf_counter() - tic
+    sent = time.perf_counter()
+    clock["dispatch"] += sent - tic
     stats["batch_sizes"][b] = 1
+    stats["trace"] = trace = []                      # per decision: (batch size, live, dispatch to result s)
+    sent_shape = (b, len(first))
     warm: dict[int, concurrent.futures.Future] = {}
     pool = None
     if prewarm and tail == "shrink" and len(sizes) > 1:
@@ -257,7 +262,9 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
         while True:
             tic = time.perf_counter()
             host_log, small = jax.device_get((log, state_slice(state)))
-            clock["wait"] += time.perf_counter() - tic
+            ready = time.perf_counter()
+            clock["wait"] += ready - tic
+            trace.append((*sent_shape, round(ready - sent, 5)))
             tic, staged = time.perf_counter(), staging.seconds
             live = slot_item[:b] >= 0
             oldest = int(slot_start[:b][live].min())
@@ -309,7 +316,8 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             if n_live:
                 tic = time.perf_counter()
                 state, log = step(eps, state, slot_config[:b], slot_item[:b])
-                clock["dispatch"] += time.perf_counter() - tic
+                sent, sent_shape = time.perf_counter(), (b, n_live)
+                clock["dispatch"] += sent - tic
                 stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
             # ---- decision t's bookkeeping, while the device computes decision t + 1
             tic = time.perf_counter()
