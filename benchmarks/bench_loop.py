@@ -124,6 +124,7 @@ def main():
                                                   f", batch sizes {stats['batch_sizes']}" if stats else ""),
                   flush=True)
         med = lambda key: float(np.median([x[key] for x in reps]))  # noqa: E731
+        full_steps = [x["loop_full_batch_step_s"] for x in reps if x.get("loop_full_batch_step_s")]
         stage_median = None
         if reps and reps[0]["stats"]:
             keys = reps[0]["stats"]["seconds"].keys()
@@ -133,7 +134,9 @@ def main():
             "par": args.par, "ser": args.ser, "tail": args.tail if has_tail else None,
             "writer": not args.no_writer,
             "median": {"loop_rate": med("loop_rate"), "fused_rate": med("fused_rate"), "ratio": med("ratio"),
-                       "loop_wall_s": med("loop_wall_s"), "stage_seconds": stage_median},
+                       "loop_wall_s": med("loop_wall_s"), "stage_seconds": stage_median,
+                       "fused_step_s": med("fused_step_s"),
+                       "loop_full_batch_step_s": float(np.median(full_steps)) if full_steps else None},
             "first_run": {"wall_s": wall0, "episode_decisions": n0, "first_decision_s": first0,
                           "first_step_call_s": first_step_call_s, "stats": stats0},
             "repeats": reps,
