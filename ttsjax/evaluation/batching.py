@@ -206,8 +206,8 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     is called after each decision. `stats` (a dict) receives the host time per stage in seconds, the
     decisions run at each batch size, and a trace: per decision (batch size, live episodes, seconds from its
     dispatch to its result: the device's time for it, plus any host work that outlasted it).
-    prewarm: compile `step` at the smaller tail sizes in a background thread from the start (by calling it
-    once on a gathered part of the first batch), so the tail rarely waits for a compile; only for a step
+    prewarm: compile `step` at the smaller tail sizes on a background thread from the first decision on (by
+    calling it once on a gathered part of the batch), so the tail rarely waits for a compile; only for a step
     without side effects (a JAX-native proposer's), as the call is executed."""
     b_full = env.config.batch_size
     flush_every = flush_every or b_full
@@ -253,11 +253,6 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     sent_shape = (b, len(first))
     warm: dict[int, concurrent.futures.Future] = {}
     pool = None
-    if prewarm and tail == "shrink" and len(sizes) > 1:
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
-        for size in sizes[1:]:
-            args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(), np.full(size, -1))
-            warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
     try:
         while True:
             tic = time.perf_counter()
@@ -265,6 +260,12 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             ready = time.perf_counter()
             clock["wait"] += ready - tic
             trace.append((*sent_shape, round(ready - sent, 5)))
+            if t == 0 and prewarm and tail == "shrink" and len(sizes) > 1:   # after the first decision
+                pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
+                for size in sizes[1:]:
+                    args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(),
+                            np.full(size, -1))
+                    warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
             tic, staged = time.perf_counter(), staging.seconds
             live = slot_item[:b] >= 0
             oldest = int(slot_start[:b][live].min())
