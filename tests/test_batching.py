@@ -55,8 +55,8 @@ def test_tail_sizes_and_refill_buckets():
         batching.tail_sizes(8, "half")
     with pytest.raises(ValueError, match="tail mode"):
         EV.EvalConfig(tail="half")
-    assert [batching.refill_bucket(n, 256) for n in (0, 1, 4, 5, 16, 17, 64, 65, 256)] == [
-        4, 4, 4, 16, 16, 64, 64, 256, 256]
+    assert [batching.refill_bucket(n, 256) for n in (0, 1, 2, 3, 5, 16, 17, 64, 65, 256)] == [
+        2, 2, 2, 4, 8, 16, 32, 64, 128, 256]
     assert batching.refill_bucket(20, 24) == 24
 
 

@@ -55,7 +55,8 @@ from ttsjax.world.scene import Geoms
 
 TAIL_FACTOR = 2      # each smaller tail size is the previous one / TAIL_FACTOR ...
 TAIL_MIN = 16        # ... and at least this many slots (below it a step costs little more than its overhead)
-REFILL_BUCKET = 4    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes)
+REFILL_BUCKET = 2    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes; 2 measured
+#                      better than 4: less padding to copy, 0.7 s against 0.85 s of refills per 768 episodes)
 STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched (no record needs them)
 
 
