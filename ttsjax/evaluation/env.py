@@ -68,7 +68,11 @@ class EpisodeArrays:
 
 @struct.dataclass
 class LoopState:
-    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS."""
+    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS.
+    For the baseline's assistant levels ("L1_gt", "L2_gt", `ttsjax.sim.assistant`): prev_position (3,) the
+    position at the start of the previous decision (the start at first); help_history (L2_WINDOW,) bool the
+    L2 help given at the last decisions, oldest first (True-filled at the start: `assistant.l2_help`);
+    target_detected () bool whether the stop detector saw the target from the current position."""
 
     uav: flight.UAVState
     step: jax.Array
@@ -80,6 +84,9 @@ class LoopState:
     tokens: jax.Array
     dist_history: jax.Array
     key: jax.Array
+    prev_position: jax.Array
+    help_history: jax.Array
+    target_detected: jax.Array
 
 
 @struct.dataclass
@@ -168,7 +175,9 @@ class Environment:
     def _observation_one(self, ep: EpisodeArrays, state: LoopState, depth) -> proposers.Observation:
         pos, yaw = state.uav.position, state.uav.yaw
         cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
-        hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth)
+        hint = assistant.stage_hint(self.config.assistant, pos, yaw, state.step, ep.ref_path, ep.ref_valid, depth,
+                                    prev_position=state.prev_position, help_history=state.help_history,
+                                    target_detected=state.target_detected)
         return proposers.Observation(position=pos, yaw=yaw, depth=depth, cam_pos=cam_pos, cam_mat=cam_mat,
                                      fovy=jnp.float32(90.0), step=state.step, hint=hint, bearing=ep.bearing,
                                      instruction=ep.instruction)
@@ -203,7 +212,10 @@ class Environment:
         r = self.quad.body_radius
         hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
                                                  lambda: jnp.int32(-1)), (eps.geoms, positions, state.active))
-        return jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params)
+        new, end_pos, stop = jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params)
+        helped = jax.vmap(assistant.push_help)(state.help_history, obs.hint != assistant.HINT_NONE)  # L2's deque
+        new = new.replace(help_history=jnp.where(state.active[:, None], helped, new.help_history))
+        return new, end_pos, stop
 
     def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
                     params: EvalParams):
@@ -235,7 +247,9 @@ class Environment:
         new = LoopState(uav=uav, step=step, active=term == TERM_RUNNING, termination=term, stop_index=stop_index,
                         stop_position=stop_position,
                         collision=state.collision | collided, tokens=state.tokens + decision.tokens,
-                        dist_history=history, key=state.key)
+                        dist_history=history, key=state.key, prev_position=state.uav.position,
+                        help_history=state.help_history,
+                        target_detected=target_seen)   # the L2 trigger's target detection (assistant.l2_help)
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
@@ -253,7 +267,8 @@ class Environment:
                          stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
                          collision=jnp.bool_(False), tokens=jnp.int32(0),
                          dist_history=jnp.full(self.config.no_progress_window, dist0, jnp.float32),
-                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index))
+                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index), prev_position=ep.start.qpos[:3],
+                         help_history=assistant.initial_help_history(), target_detected=jnp.bool_(False))
 
     def pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
