@@ -16,6 +16,8 @@ import pytest
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation.settings import stack_params, take_params
 from ttsjax.sim import assistant as A
+from ttsjax.sim import depth as depth_lib
+from ttsjax.sim import detector
 from ttsjax.sim.assistant import HINT_NONE, HINTS
 from ttsjax.world import episodes
 
@@ -150,10 +152,12 @@ def _random_case(rng, kind):
         move = np.zeros(3)
     elif kind == "tiny":                  # |cross| < 1 with a large angle
         move = np.r_[rng.normal(size=2) * 0.03, 0.0]
-    elif kind == "reverse":               # the target straight behind (anti-parallel, exact along an axis)
-        cur = np.r_[np.round(cur[:2]), cur[2]]
-        path = np.array([cur + [-30.0, 0, 0]], float)
-        move = np.array([rng.uniform(0.5, 8.0), 0.0, 0.0])
+    elif kind == "reverse":               # the target straight behind (anti-parallel): float32 rounds the
+        d = rng.normal(size=2)            # cosine below -1 in ~7 % of these (the JAX version must clip)
+        d /= np.linalg.norm(d)
+        cur = np.r_[0.0, 0.0, cur[2]]
+        path = np.array([np.r_[-d * rng.uniform(1, 200), cur[2]]])
+        move = np.r_[d * rng.uniform(1, 50), 0.0]
     pre = cur - move
     n_dec = 0 if kind == "start" else int(rng.integers(1, 8))
     frames = np.concatenate([rng.normal(size=(5 * n_dec + 1, 3)) * 50.0])
@@ -258,6 +262,7 @@ FLY_X = ((0.0, 0.0, 10.0), (10.0, 0.0, 10.0))          # the last move: 10 m alo
     ([[0, 0, 10], [10, 0, 10], [30, 30, 12], [100, 0, 12]], 50.0, "left"),     # ... toward +y
     ([[0, 0, 10], [10, 0, 10], [15, 0, 2], [100, 0, 2]], 50.0, "landing"),     # 8 m down, 5 ahead: vertical
     ([[0, 0, 10], [10, 0, 10], [14, 0, 5], [100, 0, 5]], 50.0, "cruise"),      # 5 m down: the turn rule
+    ([[0, 0, 10], [10, 0, 10], [18, 0, 2], [100, 0, 2]], 50.0, "cruise"),      # 8 down, 8 ahead: a tie, x wins
     ([[0, 0, 10], [10, 0, 10], [16, 0, 10]], 50.0, "landing"),                 # 6 m from the end, level
     ([[0, 0, 10], [10, 0, 10], [16, 0, 12]], 50.0, "cruise"),                  # near the end but 2 m up, clear
 ])
@@ -282,6 +287,8 @@ def test_hand_built_quirks():
     assert HINTS[int(idx)] == "landing"                                         # 6 m from the (valid) end
     # the straight-behind target: float64 reads 180 degrees -> a turn, cross 0 -> "left" (JAX clips, agrees)
     assert _both((0, 0, 10), (10, 0, 10), [[-20, 0, 10]]) == ("left", "left")
+    assert _both((-31.959169387817383, -23.328601837158203, 10), (0, 0, 10),    # float32 cosine -1.0000001
+                 [[-39.28239822387695, -28.674196243286133, 10.0]]) == ("left", "left")
     # a pure climb to the last point right above (distance_to_end 0): take off; 2 m below it, clear below:
     # the turn rule with cur_vec horizontally 0 -> angle 90 -> "left"
     assert _both((0, 0, 10), (10, 0, 10), [[10, 0, 30]]) == ("take off", "take off")
@@ -378,8 +385,9 @@ def _closed_loop(level, n_decisions=6):
     for _ in range(n_decisions):
         before = state
         state, obs = step(eps, state)
-        logs.append(jax.device_get((before.active, before.target_detected, obs.position, obs.hint, obs.depth)))
-    return eps_host, logs
+        logs.append(jax.device_get((before.active, before.target_detected, obs.position, obs.hint, obs.depth,
+                                    obs.yaw)))
+    return eps_host, logs, eps, cfg
 
 
 def _down_clearance(depth):
@@ -388,11 +396,11 @@ def _down_clearance(depth):
 
 
 def test_l1_gt_in_the_closed_loop_equals_the_rule_on_the_logged_positions():
-    eps_host, logs = _closed_loop("L1_gt")
+    eps_host, logs, _, _ = _closed_loop("L1_gt")
     checked = set()
     for b, ep in enumerate(eps_host):
         positions = []
-        for active, _, pos, hint, depth in logs:
+        for active, _, pos, hint, depth, _ in logs:
             if not active[b]:
                 break
             positions.append(pos[b])
@@ -406,12 +414,21 @@ def test_l1_gt_in_the_closed_loop_equals_the_rule_on_the_logged_positions():
 
 
 def test_l2_gt_in_the_closed_loop_follows_the_deque_rule():
-    eps_host, logs = _closed_loop("L2_gt", n_decisions=5)
+    eps_host, logs, eps, cfg = _closed_loop("L2_gt", n_decisions=5)
+
+    @jax.jit
+    def seen_from(ep, pos, yaw):      # the stop detector's target_seen at a pose (what act stores)
+        cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
+        return detector.detect(ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, pos, cam_pos,
+                               cam_mat, jnp.float32(90.0), cfg.resolution, cfg.stop_range)[0]
+
     for b, ep in enumerate(eps_host):
         detections, hints, positions = [], [], []
-        for active, seen, pos, hint, depth in logs:
+        one = jax.tree.map(lambda a, b=b: a[b], eps)
+        for k, (active, seen, pos, hint, depth, yaw) in enumerate(logs):
             if not active[b]:
                 break
+            assert bool(seen[b]) == (k > 0 and bool(seen_from(one, jnp.asarray(pos[b]), jnp.asarray(yaw[b]))))
             detections.append(ref_depth_detection(np.clip(np.nan_to_num(depth[b], nan=0.0), 0, 100)) or bool(seen[b]))
             hints.append(int(hint[b]))
             positions.append(pos[b])
