@@ -49,22 +49,22 @@ def _hint(level, position, yaw, path, depth_views=None, step=1):
 
 def test_l1_hints_follow_the_reference_path():
     straight = [[0, 0, 10], [100, 0, 10]]
-    assert _hint("L1", (0, 0, 10), 0.0, straight) == HINT_CRUISE
-    assert _hint("L1", (0, 0, 10), np.pi / 2, straight) == HINT_RIGHT     # facing +y, the path goes +x
-    assert _hint("L1", (0, 0, 10), -np.pi / 2, straight) == HINT_LEFT
+    assert _hint("L1_lookahead", (0, 0, 10), 0.0, straight) == HINT_CRUISE
+    assert _hint("L1_lookahead", (0, 0, 10), np.pi / 2, straight) == HINT_RIGHT     # facing +y, the path goes +x
+    assert _hint("L1_lookahead", (0, 0, 10), -np.pi / 2, straight) == HINT_LEFT
     climb = [[0, 0, 2], [0, 0, 20], [100, 0, 20]]
-    assert _hint("L1", (0, 0, 2), 0.0, climb) == HINT_TAKEOFF
+    assert _hint("L1_lookahead", (0, 0, 2), 0.0, climb) == HINT_TAKEOFF
     descend = [[0, 0, 20], [50, 0, 20], [50, 0, 3]]
-    assert _hint("L1", (49, 0, 20), 0.0, descend) == HINT_LANDING
+    assert _hint("L1_lookahead", (49, 0, 20), 0.0, descend) == HINT_LANDING
     # The nearest point is found on a segment, not only at vertices: halfway along a long leg, still cruise.
-    assert _hint("L1", (50, 1, 10), 0.0, straight) == HINT_CRUISE
+    assert _hint("L1_lookahead", (50, 1, 10), 0.0, straight) == HINT_CRUISE
 
 
 def test_l2_hints_only_when_triggered_and_none_never():
     straight = [[0, 0, 10], [100, 0, 10]]
-    assert _hint("L2", (50, 1, 10), 0.0, straight) == HINT_NONE
-    assert _hint("L2", (50, 1, 10), 0.0, straight, step=0) == HINT_CRUISE
-    assert _hint("L2", (50, 30, 10), 0.0, straight) != HINT_NONE          # 30 m off the path
+    assert _hint("L2_lookahead", (50, 1, 10), 0.0, straight) == HINT_NONE
+    assert _hint("L2_lookahead", (50, 1, 10), 0.0, straight, step=0) == HINT_CRUISE
+    assert _hint("L2_lookahead", (50, 30, 10), 0.0, straight) != HINT_NONE          # 30 m off the path
     assert _hint("none", (50, 30, 10), 0.0, straight) == HINT_NONE
 
 

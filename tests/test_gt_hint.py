@@ -1,4 +1,4 @@
-"""The baseline's L1 hint and L2 trigger ("L1_gt" / "L2_gt", `ttsjax.sim.assistant`) against an independent
+"""The baseline's L1 hint and L2 trigger ("L1" / "L2", `ttsjax.sim.assistant`) against an independent
 transcription of TravelUAV's `Assist` (written here in plain Python, in AirSim's NED frame), hand-built cases,
 the L2 deque rule, and a tiny closed loop.
 
@@ -303,12 +303,12 @@ def test_baseline_frames_and_levels():
     np.testing.assert_allclose(f[-1], [5, 5, 0])
     np.testing.assert_allclose(f[-6], [5, 0, 0])
     np.testing.assert_allclose(f[0], [0, 0, 0])
-    assert {"L1", "L2", "L1_gt", "L2_gt", "L3", "none"} == set(A.LEVELS)
-    assert A.LEVEL_RULES["L1"] == "ahead" and A.LEVEL_RULES["L1_gt"] == "gt"      # defaults unchanged
-    assert EV.EvalConfig().assistant == "L1"
-    EV.EvalConfig(assistant="L2_gt")                                              # a valid level
+    assert {"L1", "L2", "L3", "none", "L1_lookahead", "L2_lookahead"} == set(A.LEVELS)
+    assert A.LEVEL_RULES["L1"] == "gt" and A.LEVEL_RULES["L1_lookahead"] == "ahead"
+    assert EV.EvalConfig().assistant == "L1"                                   # the baseline's hint by default
+    EV.EvalConfig(assistant="L2")                                              # a valid level
     with pytest.raises(ValueError, match="prev_position"):
-        A.stage_hint("L1_gt", jnp.zeros(3), 0.0, 1, jnp.zeros((2, 3)), jnp.ones(2, bool), jnp.ones((5, 8, 8)))
+        A.stage_hint("L1", jnp.zeros(3), 0.0, 1, jnp.zeros((2, 3)), jnp.ones(2, bool), jnp.ones((5, 8, 8)))
 
 
 # ---- L2 ---------------------------------------------------------------------------------------------------
@@ -351,7 +351,7 @@ def test_l2_depth_thresholds_per_view(view, value, helped):
     assert bool(A.l2_help(jnp.asarray(d), jnp.bool_(True), A.initial_help_history()))      # target seen
     forced = A.initial_help_history().at[3].set(False)
     assert bool(A.l2_help(jnp.asarray(d), jnp.bool_(False), forced))
-    hint = A.stage_hint("L2_gt", jnp.asarray([10.0, 0, 10]), 0.0, 2, jnp.asarray([[10, 0, 10], [30, 0, 10.0]]),
+    hint = A.stage_hint("L2", jnp.asarray([10.0, 0, 10]), 0.0, 2, jnp.asarray([[10, 0, 10], [30, 0, 10.0]]),
                         jnp.ones(2, bool), jnp.asarray(d), prev_position=jnp.asarray([0.0, 0, 10]),
                         help_history=A.initial_help_history(), target_detected=jnp.bool_(False))
     assert HINTS[int(hint)] == ("cruise" if helped else "none")
@@ -396,7 +396,7 @@ def _down_clearance(depth):
 
 
 def test_l1_gt_in_the_closed_loop_equals_the_rule_on_the_logged_positions():
-    eps_host, logs, _, _ = _closed_loop("L1_gt")
+    eps_host, logs, _, _ = _closed_loop("L1")
     checked = set()
     for b, ep in enumerate(eps_host):
         positions = []
@@ -405,16 +405,16 @@ def test_l1_gt_in_the_closed_loop_equals_the_rule_on_the_logged_positions():
                 break
             positions.append(pos[b])
             frames = A.baseline_frames(positions)
-            want = ref_notice(frames.tolist(), np.asarray(ep.reference_path).tolist(), _down_clearance(depth[b]))
+            want = ref_notice(frames.tolist(), A.densify(ep.reference_path).tolist(), _down_clearance(depth[b]))
             assert HINTS[int(hint[b])] == want, (b, len(positions))
-            assert A.gt_hint(frames, ep.reference_path, _down_clearance(depth[b])) == want
+            assert A.gt_hint(frames, A.densify(ep.reference_path), _down_clearance(depth[b])) == want
             checked.add(want)
         assert len(positions) >= 2
     assert len(checked) >= 2, checked          # more than the first decision's "take off"
 
 
 def test_l2_gt_in_the_closed_loop_follows_the_deque_rule():
-    eps_host, logs, eps, cfg = _closed_loop("L2_gt", n_decisions=5)
+    eps_host, logs, eps, cfg = _closed_loop("L2", n_decisions=5)
 
     @jax.jit
     def seen_from(ep, pos, yaw):      # the stop detector's target_seen at a pose (what act stores)
@@ -437,5 +437,18 @@ def test_l2_gt_in_the_closed_loop_follows_the_deque_rule():
         for k, h in enumerate(hints):
             if helps[k]:
                 frames = A.baseline_frames(positions[:k + 1])
-                assert HINTS[h] == ref_notice(frames.tolist(), np.asarray(ep.reference_path).tolist(),
+                assert HINTS[h] == ref_notice(frames.tolist(), A.densify(ep.reference_path).tolist(),
                                               _down_clearance(logs[k][4][b]))
+
+
+def test_the_baseline_rules_read_the_reference_resampled_every_metre():
+    path = np.array([[0.0, 0, 5], [10, 0, 5], [10, 2.5, 5], [10, 2.5, 5]])     # a 10 m leg, a 2.5 m leg, a repeat
+    d = A.densify(path)
+    np.testing.assert_allclose(d[0], path[0])
+    np.testing.assert_allclose(d[-1], path[-1])
+    assert len(d) == 1 + 10 + 3 + 1                         # ceil(10 / 1) + ceil(2.5 / 1) pieces, the repeat kept
+    assert np.linalg.norm(np.diff(d, axis=0), axis=1).max() <= 1.0 + 1e-12
+    for corner in path:                                      # corners are kept exactly
+        assert np.min(np.linalg.norm(d - corner, axis=1)) < 1e-12
+    np.testing.assert_allclose(A.level_reference("L1", path), d)
+    np.testing.assert_allclose(A.level_reference("L1_lookahead", path), path)   # the look-ahead interpolates itself

@@ -69,7 +69,7 @@ class EpisodeArrays:
 @struct.dataclass
 class LoopState:
     """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS.
-    For the baseline's assistant levels ("L1_gt", "L2_gt", `ttsjax.sim.assistant`): prev_position (3,) the
+    For the baseline's assistant levels ("L1", "L2", `ttsjax.sim.assistant`): prev_position (3,) the
     position at the start of the previous decision (the start at first); help_history (L2_WINDOW,) bool the
     L2 help given at the last decisions, oldest first (True-filled at the start: `assistant.l2_help`);
     target_detected () bool whether the stop detector saw the target from the current position."""
@@ -116,7 +116,7 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
     for i, d in enumerate(ep.distractors[:dmax]):
         dist[i] = objects.object_centre(d.type, d.pos)
         dvalid[i] = True
-    p = ep.reference_path
+    p = assistant.level_reference(config.assistant, ep.reference_path)   # what the hint reads
     pmax = bucket_size(len(p), config.path_bucket)
     ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
     bearing = bearing_direction(ep)
@@ -274,7 +274,7 @@ class Environment:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
         cfg = self.config
         n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
-        n_path = max(len(e.reference_path) for e in episodes)
+        n_path = max(len(assistant.level_reference(cfg.assistant, e.reference_path)) for e in episodes)
         return bucket_size(n_geoms, cfg.geom_bucket), bucket_size(n_path, cfg.path_bucket)
 
     def load(self, ep: Episode, slot: int, pads) -> EpisodeArrays:

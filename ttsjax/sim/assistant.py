@@ -2,20 +2,22 @@
 
 A level name maps to a rule (`LEVEL_RULES`); the level is static (chosen when the evaluator is built).
 
-  "L1" (rule "ahead"):   a hint at every decision from the reference path: the direction from the UAV to
-          the point `lookahead` metres further along the path than the path point nearest to it: take off /
-          landing when that point is more than 3 m above / below and the climb is steeper than 1 in 2; else
-          left / right when it lies more than 30 degrees off the heading; else cruise.
-  "L2" (rule "ahead_l2"):   the L1 hint, but only when triggered: at the first decision, or when the
-          UAV is more than `trigger_distance` from the reference path; otherwise no hint.
-  "L1_gt" (rule "gt"):   the baseline's own L1 hint at every decision, exactly as TravelUAV computes it
+  "L1" (rule "gt"):   the baseline's own L1 hint at every decision, exactly as TravelUAV computes it
           (`Assist.get_assist_notice_with_gt` with `always_help`): see `gt_hint` (host, NumPy) and
-          `gt_hint_index` (JAX) for the rule and the quirks it keeps.
-  "L2_gt" (rule "gt_l2"):   the baseline's L2: the same hint, only when `l2_help` says help is due
+          `gt_hint_index` (JAX) for the rule and the quirks it keeps. It reads the reference path resampled
+          every metre (`densify`), as the baseline's recorded trajectory is.
+  "L2" (rule "gt_l2"):   the baseline's L2: the same hint, only when `l2_help` says help is due
           (`Assist.judge_helps` + the deque rule of `Assist.get_assist_notice`); otherwise no hint.
   "L3" (rule "depth"):   rules on depth (no reference path): front central depth < 10 m -> turn to the side
           view with more room; a side view < 7 m -> turn away from it; down view < 7 m -> take off; else cruise.
   "none": never a hint.
+  "L1_lookahead" (rule "ahead", the legacy protocol's L1):   a hint at every decision from the reference
+          path: the direction from the UAV to the point `lookahead` metres further along the path than the
+          path point nearest to it: take off / landing when that point is more than 3 m above / below and the
+          climb is steeper than 1 in 2; else left / right when it lies more than 30 degrees off the heading;
+          else cruise. (Not the baseline's rule: it hands a policy the direction of the path ahead.)
+  "L2_lookahead" (rule "ahead_l2"):   that hint, but only when triggered: at the first decision, or when the
+          UAV is more than `trigger_distance` from the reference path; otherwise no hint.
 The baseline's rules are written up in docs/protocol.md ("Hints (assistant levels)").
 Pure single-episode functions, except `gt_hint` (host-side NumPy, for logs and tests).
 """
@@ -30,10 +32,33 @@ from ttsjax.sim.views import clean_depth, roi_mask
 # The hint vocabulary (the baseline's L1 assistant): an observation's `hint` is an index into HINTS.
 HINTS = ("none", "take off", "landing", "left", "right", "cruise")
 HINT_NONE, HINT_TAKEOFF, HINT_LANDING, HINT_LEFT, HINT_RIGHT, HINT_CRUISE = range(6)
-# Level name -> rule. The planned rename (the baseline's rules become "L1"/"L2", today's look-ahead ones
-# "L1_lookahead"/"L2_lookahead") is a change of this one line.
-LEVEL_RULES = {"L1": "ahead", "L2": "ahead_l2", "L1_gt": "gt", "L2_gt": "gt_l2", "L3": "depth", "none": "none"}
+# Level name -> rule.
+LEVEL_RULES = {"L1": "gt", "L2": "gt_l2", "L3": "depth", "none": "none", "L1_lookahead": "ahead",
+               "L2_lookahead": "ahead_l2"}
 LEVELS = tuple(LEVEL_RULES)
+# The baseline's reference is its recorded trajectory, one point per logged frame (about a metre apart); ours
+# are the planner's corner points (median 17 m apart, up to ~490 m). The baseline's rules ("take the first
+# point more than 3 m away") read a dense path, so the "gt" rules get the reference resampled at this spacing.
+GT_PATH_SPACING = 1.0
+
+
+def densify(path, spacing: float = GT_PATH_SPACING) -> np.ndarray:
+    """(Q, 3) the polyline `path` (P, 3) resampled every `spacing` metres of arc length, its corners and last
+    point kept (each segment is cut into ceil(length / spacing) equal pieces)."""
+    p = np.asarray(path, np.float64).reshape(-1, 3)
+    out = [p[:1]]
+    for a, b in zip(p[:-1], p[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing - 1e-9)))
+        out.append(a + (np.arange(1, n + 1)[:, None] / n) * (b - a))
+    return np.concatenate(out)
+
+
+def level_reference(level: str, path) -> np.ndarray:
+    """The reference path the hint of `level` reads: dense (`densify`) for the baseline's rules, the planner's
+    polyline for the look-ahead ones (they interpolate it themselves)."""
+    if level not in LEVELS:
+        raise ValueError(f"unknown assistant level {level!r}; valid: {LEVELS}")
+    return densify(path) if LEVEL_RULES[level] in ("gt", "gt_l2") else np.asarray(path)
 
 
 def _path_hint(position, yaw, path, path_valid, lookahead):

@@ -11,8 +11,8 @@ Per episode (deterministic from (seed, episode index)):
   Yaw = heading of the path at that arc length (a vertical segment takes the next horizontal heading), plus
   noise: with probability `p_uniform_yaw` uniform on the circle, else N(0, `yaw_sigma`).
 Observation at each pose: the five depth views (JAX caster, `resolution`^2, batched over poses and chunked over
-episodes), the L1 hint (`assistant.stage_hint("L1", ...)`), the world bearing of the instruction (as the
-evaluator computes it) and the instruction token ids (`ttsjax.world.text.encode`).
+episodes), the legacy L1 hint (`assistant.stage_hint("L1_lookahead", ...)`), the world bearing of the
+instruction (as the evaluator computes it) and the instruction token ids (`ttsjax.world.text.encode`).
 Label: the expert waypoint = the reference-path point `lookahead` (8) m of arc length beyond the path point
 nearest to the pose (clipped at the path's end), relative to the pose, in the BODY frame:
 x forward, y LEFT, z up (`ttsjax.sim.frames.world_to_body`).
@@ -172,7 +172,7 @@ def _make_chunk_fn(resolution: int, clearance: float):
         ok = clear >= clearance
         pos = jnp.where(ok[:, None], pos, base)
         dep = jax.vmap(lambda p, y: depth_fn(geoms, p, y))(pos, yaw)
-        hint = jax.vmap(lambda p, y: assistant.stage_hint("L1", p, y, 0, path, valid, None))(pos, yaw)
+        hint = jax.vmap(lambda p, y: assistant.stage_hint("L1_lookahead", p, y, 0, path, valid, None))(pos, yaw)
         return pos, dep, hint
 
     return jax.jit(lambda g, p, b, y, path, v: jax.lax.map(lambda x: one(*x), (g, p, b, y, path, v)))
