@@ -41,7 +41,7 @@ from ttsjax.sim import depth as depth_lib
 from ttsjax.sim.quadrotor import QuadParams
 from ttsjax.world import maps, objects, text
 from ttsjax.world.episodes import Episode, episode_bearing
-from ttsjax.world.scene import Geoms
+from ttsjax.world.scene import BOX, CAPSULE, SPHERE, Geoms
 
 
 @struct.dataclass
@@ -50,7 +50,11 @@ class EpisodeArrays:
     d >= 1 distractor d; target (3,) centre; distractors (D, 3) centres, distractor_valid (D,);
     ref_path (P, 3), ref_valid (P,); bearing (3,) world direction of the instruction's bearing;
     start (); host_id () int32 index for the host depth backend; instruction (L,) int32 token ids;
-    real () False for batch padding."""
+    real () False for batch padding.
+    What the surrogate's "apparent" perception reads (`proposers.EpisodeInfo`; S = OBJECT_SAMPLES):
+    target_points (S, 3), target_points_valid (S,); target_size (2,) (width, height) metres;
+    distractor_points (D, S, 3), distractor_points_valid (D, S); distractor_size (D, 2);
+    distractor_similarity (D,) in [0, 1]; target_unseen () bool (the target's type is of the "unseen" split)."""
 
     geoms: collision.DeviceGeoms
     owner: jax.Array
@@ -64,6 +68,17 @@ class EpisodeArrays:
     host_id: jax.Array
     instruction: jax.Array
     real: jax.Array
+    target_points: jax.Array | None = None
+    target_points_valid: jax.Array | None = None
+    target_size: jax.Array | None = None
+    distractor_points: jax.Array | None = None
+    distractor_points_valid: jax.Array | None = None
+    distractor_size: jax.Array | None = None
+    distractor_similarity: jax.Array | None = None
+    target_unseen: jax.Array | None = None
+
+
+OBJECT_SAMPLES = 12  # S: sample points per object for the "apparent" perception's visible share
 
 
 @struct.dataclass
@@ -109,6 +124,7 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
     for i, d in enumerate(ep.distractors[:dmax]):
         dist[i] = objects.object_centre(d.type, d.pos)
         dvalid[i] = True
+    looks = _object_looks(ep, dist, dmax)
     p = ep.reference_path
     pmax = bucket_size(len(p), config.path_bucket)
     ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
@@ -119,7 +135,40 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
         ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
         start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
-        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True))
+        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True),
+        **{k: jnp.asarray(v) for k, v in looks.items()})
+
+
+def _object_looks(ep: Episode, distractor_centres: np.ndarray, dmax: int) -> dict:
+    """A minimal fill of the "apparent" perception's fields: each object's sample points are its centre
+    (repeated; only index 0 valid), its size the (larger horizontal side, height) of its geoms' world bounding box,
+    every distractor's similarity 0.5, and the target unseen when its type is of the "unseen" split."""
+    s = OBJECT_SAMPLES
+    centre = np.asarray(objects.object_centre(ep.target.type, ep.target.pos), np.float32)
+    first = np.arange(s) == 0
+    d_size = np.zeros((dmax, 2), np.float32)
+    d_valid = np.zeros((dmax, s), bool)
+    for i, d in enumerate(ep.distractors[:dmax]):
+        d_size[i] = _box_size(d.geoms("distractor"))
+        d_valid[i] = first
+    return dict(target_points=np.repeat(centre[None], s, 0), target_points_valid=first,
+                target_size=_box_size(ep.target.geoms("target")),
+                distractor_points=np.repeat(distractor_centres[:, None], s, 1), distractor_points_valid=d_valid,
+                distractor_size=d_size, distractor_similarity=np.full(dmax, 0.5, np.float32),
+                target_unseen=np.bool_(objects.CATALOGUE[ep.target.type].split == "unseen"))
+
+
+def _box_size(geoms: Geoms) -> np.ndarray:
+    """(2,) (width, height) metres of the world axis-aligned bounding box of `geoms` (exact for every primitive):
+    width the larger of its x and y sides."""
+    rot = geoms.rotation_matrices()
+    r, h = geoms.size[:, :1], geoms.size[:, 1:2]
+    axis = np.abs(rot[:, :, 2])                                     # a cylinder's / capsule's axis in the world
+    ext = np.where(geoms.type[:, None] == CAPSULE, h * axis + r, h * axis + r * np.sqrt(np.maximum(1 - axis ** 2, 0)))
+    ext = np.where(geoms.type[:, None] == SPHERE, r, ext)
+    ext = np.where(geoms.type[:, None] == BOX, np.einsum("gij,gj->gi", np.abs(rot), geoms.size), ext)
+    lo, hi = (geoms.pos - ext).min(0), (geoms.pos + ext).max(0)
+    return np.array([max(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2]], np.float32)
 
 
 def bearing_direction(ep: Episode) -> np.ndarray:
@@ -186,7 +235,8 @@ class Environment:
         -> Select, with this episode's `params` (no batch axis)."""
         k_goal, k_dec = jax.random.split(key)
         info = proposers.EpisodeInfo(target=ep.target, distractors=ep.distractors,
-                                     distractor_valid=ep.distractor_valid)
+                                     distractor_valid=ep.distractor_valid,
+                                     **{f: getattr(ep, f) for f in proposers.APPARENT_FIELDS})
         geoms = ep.geoms if self.config.safety == "geometric" else None
         return pipeline.explore_refine_select(k_dec, obs, info, self.goal(k_goal, ep, obs), self.proposer,
                                               params.proposer, params.score, params.par, params.ser, self.pipe,

@@ -58,7 +58,8 @@ class Evaluator:
         self.config = config
         self.quad = quad
         self.proposer = host_proposer or registry.make_proposer(config.proposer, **(
-            {"safety_notice": config.safety_notice} if config.proposer == "surrogate" else {}))
+            {"safety_notice": config.safety_notice, "perception": config.perception}
+            if config.proposer == "surrogate" else {}))
         self.env = Environment(config, quad, self.proposer)
         self.pipe = self.env.pipe
         self.n_steps = self.env.n_steps

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ttsjax.evaluation import metrics as M
-from ttsjax.policy import pipeline, registry
+from ttsjax.policy import perception, pipeline, registry
 from ttsjax.sim import assistant, flight
 from ttsjax.sim import depth as depth_lib
 from ttsjax.sim.quadrotor import ControllerGains
@@ -37,6 +37,7 @@ class EvalConfig:
     goal_mode: str = "oracle"
     assistant: str = "L1"
     safety_notice: bool = True
+    perception: str = "range"        # the surrogate's perception mode: "range" or "apparent" (proposers.SurrogateVLM)
     depth_backend: str = "jax"
     resolution: int = 16
     engine: str = "mjx"
@@ -56,6 +57,7 @@ class EvalConfig:
             raise ValueError(f"unknown depth backend {self.depth_backend!r}; valid: {depth_lib.BACKENDS}")
         if self.engine not in flight.ENGINES:
             raise ValueError(f"unknown flight engine {self.engine!r}; valid: {flight.ENGINES}")
+        perception.check_perception(self.perception)
         if self.proposer not in registry.PROPOSERS:
             raise ValueError(f"unknown proposer {self.proposer!r}; valid: {sorted(registry.PROPOSERS)}")
         if not (1 <= self.resolution <= 256):

@@ -8,8 +8,9 @@ recorded answers) implement `propose_batch` / `refine_batch` on NumPy arrays and
 episodes in one host call.
 
 `EpisodeInfo` holds what the benchmark knows but a VLM does not see as numbers (target and distractor
-positions). The surrogate uses it only through its perception model (noise, visibility, confusion); the
-Straight-to-goal bound uses it directly and says so.
+positions, sizes, sample points, look-alike similarity). The surrogate uses it only through its perception model
+(noise, visibility or apparent size, confusion; `ttsjax.policy.perception`); the Straight-to-goal bound uses it
+directly and says so.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from typing import Any, Protocol
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from ttsjax.policy import perception as perception_lib
 
 # The hint vocabulary is the assistant's; re-exported here because an Observation carries it.
 from ttsjax.sim.assistant import (  # noqa: F401
@@ -58,11 +61,30 @@ class Observation:
 
 @struct.dataclass
 class EpisodeInfo:
-    """Privileged episode facts: target (3,) centre; distractors (D, 3); distractor_valid (D,) bool."""
+    """Privileged episode facts: target (3,) centre; distractors (D, 3) centres; distractor_valid (D,) bool.
+
+    Read only by the surrogate's "apparent" perception (None where a caller has no such facts; "range" needs none):
+    target_points (S, 3) world sample points of the target, target_points_valid (S,) which exist;
+    target_size (2,) (width, height) metres; distractor_points (D, S, 3), distractor_points_valid (D, S);
+    distractor_size (D, 2); distractor_similarity (D,) in [0, 1], how alike each distractor looks to the target
+    (1 = indistinguishable); target_unseen () bool, the target's type never occurs in training.
+    """
 
     target: jax.Array
     distractors: jax.Array
     distractor_valid: jax.Array
+    target_points: jax.Array | None = None
+    target_points_valid: jax.Array | None = None
+    target_size: jax.Array | None = None
+    distractor_points: jax.Array | None = None
+    distractor_points_valid: jax.Array | None = None
+    distractor_size: jax.Array | None = None
+    distractor_similarity: jax.Array | None = None
+    target_unseen: jax.Array | None = None
+
+
+APPARENT_FIELDS = ("target_points", "target_points_valid", "target_size", "distractor_points",
+                   "distractor_points_valid", "distractor_size", "distractor_similarity", "target_unseen")
 
 
 # Valid ranges of the surrogate's knobs, as metadata of the fields (`knob_ranges()`): the sweep's
@@ -88,11 +110,19 @@ def knob_ranges() -> dict[str, dict]:
 class SurrogateParams:
     """Knobs of the surrogate VLM (all traced; they can be swept without recompiling). Metres, radians.
 
-    Perception: the target is recognised when it is within `visibility_range` and its centre is visible in a
-    depth view (in the image and not occluded: observed depth >= distance - 1 m). Then the model aims at the
-    target seen with bearing noise `bearing_noise` and relative range noise `range_noise`, stopping
-    `approach_margin` short of it; with probability
-    `p_confuse` it aims at a visible look-alike distractor instead. When it does not see the target it flies by
+    Perception, "range" mode (the default): the target is recognised when it is within `visibility_range` and its
+    centre is visible in a depth view (in the image and not occluded: observed depth >= distance - 1 m); with
+    probability `p_confuse` the model aims at a visible look-alike distractor (picked uniformly) instead.
+    Perception, "apparent" mode (`ttsjax.policy.perception`; `visibility_range` unused): the target is recognised
+    with probability sigmoid((ln px - ln px50) / `recog_px_scale`) * visible_fraction ** `recog_vis_power`, where
+    px = (`vlm_px` / 2) * max(width, height) / distance is its apparent size in the `vlm_px`-square 90 degree
+    views the VLM is given, visible_fraction the share of its sample points the depth views show unoccluded, and
+    px50 = `recog_px50`, times `unseen_px_factor` for a target of a type unseen in training. Each valid distractor
+    d is taken for the target with probability `p_confuse` * similarity_d ** `confuse_power` * (its own
+    recognition probability, px50 = `recog_px50`), independently; when any is, the model aims at one of those
+    (picked uniformly), whether or not it recognised the target.
+    Either mode: the model aims at the target seen with bearing noise `bearing_noise` and relative range noise
+    `range_noise`, stopping `approach_margin` short of it. When it does not see the target it flies by
     the instruction's initial bearing (noise `blind_bearing_noise`), or with probability `p_follow_hint` by the
     assistant's stage hint (left / right = turn 90 degrees, cruise = ahead, take off / landing = up / down).
     Obstacle awareness: with probability `p_obstacle_aware` the model looks where it is going: of the
@@ -136,6 +166,13 @@ class SurrogateParams:
     history_tokens: jax.Array = knob(6.0, NON_NEGATIVE)
     quote_tokens: jax.Array = knob(60.0, NON_NEGATIVE)
     completion_tokens: jax.Array = knob(40.0, NON_NEGATIVE)
+    # "apparent" perception (docs/surrogate.md, "Apparent perception", gives the reasoning behind each default)
+    vlm_px: jax.Array = knob(256.0, POSITIVE)
+    recog_px50: jax.Array = knob(12.0, POSITIVE)
+    recog_px_scale: jax.Array = knob(0.5, POSITIVE)
+    recog_vis_power: jax.Array = knob(1.0, NON_NEGATIVE)
+    confuse_power: jax.Array = knob(1.0, NON_NEGATIVE)
+    unseen_px_factor: jax.Array = knob(1.0, POSITIVE)
 
 
 REFLECTION_NEUTRAL = dict(p_correct=0.0, p_avoid=0.0, refine_noise_scale=1.0)
@@ -166,6 +203,25 @@ def visible(obs: Observation, point, max_range):
     return jnp.any(clear) & (jnp.linalg.norm(point - obs.position) <= max_range)
 
 
+def recognition(obs: Observation, info: EpisodeInfo, params: SurrogateParams):
+    """Recognition probabilities of the "apparent" perception: the target's `()` (px50 scaled by `unseen_px_factor`
+    when `info.target_unseen`) and each distractor's `(D,)` (validity not applied). Distances are from the UAV
+    position to each object's centre; visibility from `obs`'s depth views (`perception.visible_fraction`)."""
+
+    def one(points, valid, size, centre, px50):
+        observed, seen, dist = observed_through(obs, points)                    # (S, K) each
+        fraction = perception_lib.visible_fraction(observed, seen, dist, valid)
+        px = perception_lib.apparent_size_px(size, jnp.linalg.norm(centre - obs.position), params.vlm_px)
+        return perception_lib.recognition_probability(px, fraction, px50, params.recog_px_scale,
+                                                      params.recog_vis_power)
+
+    px50 = params.recog_px50 * jnp.where(info.target_unseen, params.unseen_px_factor, 1.0)
+    p_target = one(info.target_points, info.target_points_valid, info.target_size, info.target, px50)
+    p_d = jax.vmap(lambda pts, v, s, c: one(pts, v, s, c, params.recog_px50))(
+        info.distractor_points, info.distractor_points_valid, info.distractor_size, info.distractors)
+    return p_target, p_d
+
+
 def _hint_direction(obs: Observation):
     heading = jnp.stack([jnp.cos(obs.yaw), jnp.sin(obs.yaw), 0.0])
     dirs = jnp.stack([heading, jnp.array([0.0, 0, 1]), jnp.array([0.0, 0, -1]),
@@ -181,17 +237,25 @@ def _tokens(obs, params, refine: bool):
 
 @dataclasses.dataclass(frozen=True)
 class SurrogateVLM:
-    """A stochastic model of how a navigation VLM proposes waypoints (see `SurrogateParams`)."""
+    """A stochastic model of how a navigation VLM proposes waypoints (see `SurrogateParams`).
+
+    safety_notice: whether the first prompt carries the safety notice (default True).
+    perception: static perception mode, "range" (default: within `visibility_range` with a clear centre) or
+    "apparent" (apparent size and visible share at `vlm_px`; needs the `EpisodeInfo` fields `APPARENT_FIELDS`).
+    """
 
     safety_notice: bool = True
+    perception: str = "range"
     name: str = "surrogate"
     jax_native: bool = True
+
+    def __post_init__(self):
+        perception_lib.check_perception(self.perception)
 
     def default_params(self) -> SurrogateParams:
         return SurrogateParams()
 
-    def _perceive(self, key, obs, info, params, noise_scale):
-        k_conf, k_pick, k_b, k_r, k_blind, k_hint = jax.random.split(key, 6)
+    def _recognise_range(self, k_conf, k_pick, obs, info, params):
         sees_target = visible(obs, info.target, params.visibility_range)
         vis_d = jax.vmap(lambda d: visible(obs, d, params.visibility_range))(info.distractors)
         vis_d = vis_d & info.distractor_valid
@@ -199,6 +263,28 @@ class SurrogateVLM:
         logits = jnp.where(vis_d, 0.0, -jnp.inf)
         pick = jax.random.categorical(k_pick, jnp.where(any_d, logits, jnp.zeros_like(logits)))
         confused = any_d & (jax.random.uniform(k_conf) < params.p_confuse)
+        return sees_target, confused, pick
+
+    def _recognise_apparent(self, k_conf, k_pick, k_target, obs, info, params):
+        missing = [f for f in APPARENT_FIELDS if getattr(info, f) is None]
+        if missing:
+            raise ValueError(f"perception='apparent' needs the EpisodeInfo fields {missing}")
+        p_target, p_d = recognition(obs, info, params)
+        q = perception_lib.confusion_probability(info.distractor_similarity, p_d, params.p_confuse,
+                                                 params.confuse_power)
+        taken = info.distractor_valid & (jax.random.uniform(k_conf, q.shape) < q)
+        any_d = jnp.any(taken)
+        logits = jnp.where(taken, 0.0, -jnp.inf)
+        pick = jax.random.categorical(k_pick, jnp.where(any_d, logits, jnp.zeros_like(logits)))
+        return jax.random.uniform(k_target) < p_target, any_d, pick
+
+    def _perceive(self, key, obs, info, params, noise_scale):
+        k_conf, k_pick, k_b, k_r, k_blind, k_hint = jax.random.split(key, 6)
+        if self.perception == "range":
+            sees_target, confused, pick = self._recognise_range(k_conf, k_pick, obs, info, params)
+        else:
+            sees_target, confused, pick = self._recognise_apparent(k_conf, k_pick, jax.random.fold_in(key, 11),
+                                                                   obs, info, params)
         aim = jnp.where(confused, info.distractors[pick], info.target)
         sees = sees_target | confused
         rel = aim - obs.position

@@ -15,6 +15,24 @@ Safety modes (static): how the clearance d is obtained.
                (observed depth through q) - (distance from the camera to q). Negative means the segment goes
                behind an observed surface (through an obstacle); clipped at 0 in S_obs. Points no view sees
                (e.g. straight up) add no constraint. Needs `cam_pos`, `cam_mat`, `fovy`.
+  "paper_view": the published term read per candidate. The paper: "S_obs = log(d_safe + 1), d_safe = the minimum
+               depth inside the central region of interest of the K = 5 depth views (front, back, left, right,
+               down)" (/work/shared/REFERENCE.md's wording). Read here as: the central-RoI minimum depth of the ONE
+               view the candidate points into, d = RoI-min(view(c)), so the term differs between candidates.
+               view(c) = the view whose optical axis has the largest cosine with c - p (`candidate_view`; axes from
+               `cam_mat`). For the five levelled 90-degree views, with (f, l, u) the components of c - p along the
+               UAV's heading, its left and up: front / left / right / rear by the horizontal bearing b = atan2(l, f)
+               (|b| <= 45 deg front, 45 < b <= 135 left, -135 <= b < -45 right, else rear; ties go to the earlier of
+               front, left, right, rear), and down when -u > max(|f|, |l|) (it points mostly downward: exactly the
+               directions inside the down view's image). A candidate pointing mostly up lies in no view and is read
+               in the horizontal view of its bearing; a zero-length one in the front view. Needs `cam_mat`.
+  "paper_pixel": a second reading of "region of interest": the RoI of the same size (`roi` of each axis) centred
+               on the candidate's own pixel (the pixel its direction c - p falls in, in view(c); clipped into the
+               image for a candidate pointing mostly up; the window shrinks where it meets the border), instead of
+               the image centre: d = min depth in that window. It reads where the UAV would go, at the published
+               RoI size. Needs `cam_pos`, `cam_mat`, `fovy`.
+  (Not added: "min over the views the candidate's direction falls in": a direction lies in exactly one of the
+  five views except on their shared edges, so that reading equals "paper_view" almost everywhere.)
   "geometric": privileged upper bound: the exact distance from points on p -> c to the nearest obstacle or the
                ground, from the scene's geoms (`geoms`, a `collision.DeviceGeoms` with the same leading batch
                shape as `position`).
@@ -29,8 +47,8 @@ Defined results for degenerate input (never NaN in the total):
   - v_tar of zero length or non-finite (at the goal, unknown goal): S_tar = 0.5 for every candidate;
   - a non-finite candidate (or position): all terms 0 and total = INVALID_SCORE (below any valid total);
   - depth: +inf and values above `max_depth` are clipped to `max_depth`, NaN and negatives count as 0 m
-    (unknown is unsafe); no pixels at all (K, H or W = 0) gives d = max_depth, in "paper" and "corridor";
-  - roi = NaN: no region of interest can be read, so d = 0 m in "paper" (unknown is unsafe; `ttsjax run`
+    (unknown is unsafe); no pixels at all (K, H or W = 0) gives d = max_depth, in every depth-reading mode;
+  - roi = NaN: no region of interest can be read, so d = 0 m in the "paper*" modes (unknown is unsafe; `ttsjax run`
     refuses it before this); roi <= 0 still reads the centre pixel(s), roi >= 1 the whole view;
   - no candidates (N = 0): `score` gives (..., 0) terms;
   - `select` with nothing to select (N = 0, or every candidate masked out by `valid` or non-finite): index -1
@@ -50,7 +68,7 @@ from flax import struct
 
 from ttsjax.sim.views import clean_depth, project_points, roi_mask, safe_norm
 
-SAFETY_MODES = ("paper", "corridor", "geometric")
+SAFETY_MODES = ("paper", "corridor", "geometric", "paper_view", "paper_pixel")
 GOAL_MODES = ("oracle", "bearing", "estimate")
 DEFAULT_WEIGHTS = (0.5, 0.3, 0.2)
 INVALID_SCORE = -1e6
@@ -98,6 +116,57 @@ def paper_clearance(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 1
     # a NaN roi selects no pixel, which would read as the safest max_depth: count it as 0 m instead
     unknown = jnp.isnan(m) | jnp.isnan(jnp.asarray(roi, jnp.float32))
     return jnp.where(unknown, 0.0, jnp.clip(m, 0.0, max_depth))
+
+
+def view_clearances(depth: jax.Array, roi: jax.Array = 0.5, max_depth: float = 100.0) -> jax.Array:
+    """`(..., K)`: each view's minimum depth inside its central RoI (what "paper" takes the minimum of), with
+    "paper"'s conventions (NaN and negatives 0 m, clipped to max_depth, a NaN roi 0 m). depth `(..., K, H, W)`."""
+    k, h, w = depth.shape[-3:]
+    if h * w == 0:
+        return jnp.full(depth.shape[:-2], max_depth, depth.dtype)
+    inside = roi_mask(h, w, roi)[..., None, :, :]
+    m = jnp.min(jnp.where(inside, clean_depth(depth, max_depth), max_depth), axis=(-2, -1))
+    return jnp.where(jnp.isnan(jnp.asarray(roi, jnp.float32))[..., None], 0.0, m)
+
+
+def candidate_view(candidates, position, cam_mat) -> jax.Array:
+    """`(N,)` int32: the view each candidate points into, the one whose optical axis (-z of `cam_mat (K, 3, 3)`,
+    camera-to-world) has the largest cosine with c - p; ties go to the lowest view index. candidates (N, 3),
+    position (3,). See the module docstring ("paper_view") for the rule in the UAV's frame."""
+    axes = -cam_mat[:, :, 2]                                                    # (K, 3) unit viewing directions
+    return jnp.argmax((candidates - position) @ axes.T, axis=-1).astype(jnp.int32)
+
+
+def paper_view_clearance(candidates, position, depth, cam_mat, roi=0.5, max_depth: float = 100.0):
+    """`(N,)`: the central-RoI minimum depth of the view each candidate points into ("paper_view"). Single decision:
+    candidates (N, 3), position (3,), depth (K, H, W), cam_mat (K, 3, 3)."""
+    k, h, w = depth.shape
+    if k * h * w == 0:
+        return jnp.full(candidates.shape[:-1], max_depth)
+    return view_clearances(depth, roi, max_depth)[candidate_view(candidates, position, cam_mat)]
+
+
+def paper_pixel_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, roi=0.5, max_depth: float = 100.0):
+    """`(N,)`: minimum depth in the RoI-sized window centred on each candidate's pixel in the view it points into
+    ("paper_pixel"). The window holds the pixels whose centres lie within roi / 2 of the candidate pixel's centre
+    on both axes (image fractions; at least that pixel). Single decision; shapes as `corridor_clearance`."""
+    k, h, w = depth.shape
+    if k * h * w == 0:
+        return jnp.full(candidates.shape[:-1], max_depth)
+    view = candidate_view(candidates, position, cam_mat)                        # (N,)
+    direction = candidates - position
+    unit = direction / jnp.maximum(safe_norm(direction), _EPS)[..., None]
+    row, col, _, _ = project_points(position + unit, cam_pos, cam_mat, fovy, h, w)   # (N, K)
+    n = jnp.arange(candidates.shape[0])
+    row, col = row[n, view], col[n, view]
+    roi = jnp.asarray(roi, jnp.float32)
+    half_h = jnp.maximum(roi / 2, 0.5 / h + 1e-9)
+    half_w = jnp.maximum(roi / 2, 0.5 / w + 1e-9)
+    near_r = jnp.abs(jnp.arange(h)[None, :] - row[:, None]) / h < half_h        # (N, H)
+    near_c = jnp.abs(jnp.arange(w)[None, :] - col[:, None]) / w < half_w        # (N, W)
+    window = near_r[:, :, None] & near_c[:, None, :]
+    m = jnp.min(jnp.where(window, clean_depth(depth, max_depth)[view], max_depth), axis=(-2, -1))
+    return jnp.where(jnp.isnan(roi), 0.0, m)
 
 
 def corridor_clearance(candidates, position, depth, cam_pos, cam_mat, fovy, *, samples: int = 16,
@@ -153,10 +222,11 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
       candidates: (..., N, 3) candidate waypoints, metres, world frame.
       position: (..., 3) current UAV position.
       goal: (..., 3) target position ("oracle", "estimate") or a world direction ("bearing").
-      depth: (..., K, H, W) depth views in metres (needed by "paper" and "corridor").
+      depth: (..., K, H, W) depth views in metres (needed by every mode but "geometric").
       weights: (..., 3) w_obs, w_tar, w_prog. alpha: (...,) metres. roi: (...,) central fraction per axis.
       safety, goal_mode: static mode names (see the module docstring).
-      cam_pos (..., K, 3), cam_mat (..., K, 3, 3), fovy (..., K) or scalar degrees: camera geometry for "corridor".
+      cam_pos (..., K, 3), cam_mat (..., K, 3, 3), fovy (..., K) or scalar degrees: camera geometry for
+        "corridor" and "paper_pixel" ("paper_view" needs cam_mat only).
       geoms: `collision.DeviceGeoms` with leading shape (...) for "geometric".
       samples: points per segment for "corridor" / "geometric" (static).
     Returns:
@@ -203,6 +273,24 @@ def score(candidates, position, goal, depth=None, *, weights=DEFAULT_WEIGHTS, al
         fn = lambda c, p, dp, cp, cm, fv: corridor_clearance(  # noqa: E731
             c, p, dp, cp, cm, fv, samples=samples, max_depth=max_depth)
         clearance = _batched(fn, lead, (cand, pos, depth, cam_pos, cam_mat, fovy), (2, 1, 3, 2, 3, 1))
+    elif safety in ("paper_view", "paper_pixel"):
+        if depth is None or cam_mat is None or (safety == "paper_pixel" and cam_pos is None):
+            need = "depth and cam_mat" if safety == "paper_view" else "depth, cam_pos and cam_mat"
+            raise ValueError(f"safety={safety!r} needs {need}")
+        depth = jnp.asarray(depth, jnp.float32)
+        cam_mat = jnp.asarray(cam_mat, jnp.float32)
+        roi_arr = jnp.asarray(roi, jnp.float32)
+        k = depth.shape[-3]
+        cam_pos = jnp.zeros(cam_mat.shape[:-1], jnp.float32) if cam_pos is None else jnp.asarray(cam_pos, jnp.float32)
+        fovy = jnp.broadcast_to(jnp.asarray(fovy, jnp.float32), jnp.broadcast_shapes(jnp.shape(fovy), (k,)))
+        lead = _leading(cand.shape[:-2], pos.shape[:-1], depth.shape[:-3], cam_pos.shape[:-2],
+                        cam_mat.shape[:-3], fovy.shape[:-1], roi_arr.shape)
+        if safety == "paper_view":
+            fn = lambda c, p, dp, cp, cm, fv, r: paper_view_clearance(c, p, dp, cm, r, max_depth)  # noqa: E731
+        else:
+            fn = lambda c, p, dp, cp, cm, fv, r: paper_pixel_clearance(  # noqa: E731
+                c, p, dp, cp, cm, fv, r, max_depth)
+        clearance = _batched(fn, lead, (cand, pos, depth, cam_pos, cam_mat, fovy, roi_arr), (2, 1, 3, 2, 3, 1, 0))
     else:  # geometric
         if geoms is None:
             raise ValueError("safety='geometric' needs geoms (a collision.DeviceGeoms)")
