@@ -59,7 +59,7 @@ def expected_p(size_m, dist, px50=12.0, scale=0.5, fraction=1.0, power=1.0, vlm_
     return fraction ** power / (1 + math.exp(-(math.log(px) - math.log(px50)) / scale))
 
 
-recognition = jax.jit(proposers.recognition)
+recognition = jax.jit(proposers.apparent_recognition)
 
 
 def test_recognition_falls_with_distance_as_the_apparent_size_does():

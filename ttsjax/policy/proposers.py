@@ -203,7 +203,7 @@ def visible(obs: Observation, point, max_range):
     return jnp.any(clear) & (jnp.linalg.norm(point - obs.position) <= max_range)
 
 
-def recognition(obs: Observation, info: EpisodeInfo, params: SurrogateParams):
+def apparent_recognition(obs: Observation, info: EpisodeInfo, params: SurrogateParams):
     """Recognition probabilities of the "apparent" perception: the target's `()` (px50 scaled by `unseen_px_factor`
     when `info.target_unseen`) and each distractor's `(D,)` (validity not applied). Distances are from the UAV
     position to each object's centre; visibility from `obs`'s depth views (`perception.visible_fraction`)."""
@@ -269,7 +269,7 @@ class SurrogateVLM:
         missing = [f for f in APPARENT_FIELDS if getattr(info, f) is None]
         if missing:
             raise ValueError(f"perception='apparent' needs the EpisodeInfo fields {missing}")
-        p_target, p_d = recognition(obs, info, params)
+        p_target, p_d = apparent_recognition(obs, info, params)
         q = perception_lib.confusion_probability(info.distractor_similarity, p_d, params.p_confuse,
                                                  params.confuse_power)
         taken = info.distractor_valid & (jax.random.uniform(k_conf, q.shape) < q)
