@@ -29,6 +29,8 @@ from ttsjax.evaluation.settings import (
     T_COLLISION,
     T_MAX_STEPS,
     T_NO_PROGRESS,
+    T_STOPPED_FAR,
+    T_STUCK,
     T_SUCCESS,
     TERM_RUNNING,
     EvalConfig,
@@ -43,6 +45,12 @@ from ttsjax.world import maps, objects, text
 from ttsjax.world.episodes import Episode, episode_bearing
 from ttsjax.world.scene import Geoms
 
+MONOTONE_FRAMES = 10          # the baseline's target_distance_increasing_for_10frames: 10 logged distances
+STUCK_CLOSE_DEPTH = 1 / 2.55  # m: uint8 depth <= 1 (the baseline's depth images are metres * 2.55)
+STUCK_CLOSE_SHARE = 0.1       # "close": more than this share of a view's pixels that near
+STUCK_MIN_MOVE = 0.1          # m: "distance": moved less than this during the decision
+STUCK_TINY_DIFF = 3 / 2.55    # m: "tiny diff": mean |depth change| of the down view below this
+
 
 @struct.dataclass
 class EpisodeArrays:
@@ -50,7 +58,14 @@ class EpisodeArrays:
     d >= 1 distractor d; target (3,) centre; distractors (D, 3) centres, distractor_valid (D,);
     ref_path (P, 3), ref_valid (P,); bearing (3,) world direction of the instruction's bearing;
     start (); host_id () int32 index for the host depth backend; instruction (L,) int32 token ids;
-    real () False for batch padding."""
+    real () False for batch padding.
+
+    Object facts for perception (the "baseline" detector; `episode_arrays` always fills them, a hand-built
+    episode may leave them None): target_points (S, 3) sample points (`objects.sample_points`: part centres,
+    world metres), target_points_valid (S,); target_size (2,) (width, height) metres (`objects.object_size`);
+    distractor_points (D, S, 3), distractor_points_valid (D, S), distractor_size (D, 2) (zeros / False for a
+    padding distractor); distractor_similarity (D,) to the target type (`objects.similarity`, 0 padding);
+    target_unseen () bool: the target type is of the "unseen" split."""
 
     geoms: collision.DeviceGeoms
     owner: jax.Array
@@ -64,11 +79,23 @@ class EpisodeArrays:
     host_id: jax.Array
     instruction: jax.Array
     real: jax.Array
+    target_points: jax.Array | None = None
+    target_points_valid: jax.Array | None = None
+    target_size: jax.Array | None = None
+    distractor_points: jax.Array | None = None
+    distractor_points_valid: jax.Array | None = None
+    distractor_size: jax.Array | None = None
+    distractor_similarity: jax.Array | None = None
+    target_unseen: jax.Array | None = None
 
 
 @struct.dataclass
 class LoopState:
-    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS."""
+    """Per-episode loop state (batched). termination: -1 running, else an index into TERMINATIONS;
+    dist_history: the distances to the target of the last decisions (a ring: decision k at k % length;
+    length no_progress_window, or MONOTONE_FRAMES under the "monotone" rule); oracle: a commanded waypoint
+    came within 20 m of the target (kept only under early_end); stop_source: who fired the first stop
+    (-1 none, 0 the target, d >= 1 distractor d; the "oracle" detector reports 1 for any distractor)."""
 
     uav: flight.UAVState
     step: jax.Array
@@ -80,6 +107,8 @@ class LoopState:
     tokens: jax.Array
     dist_history: jax.Array
     key: jax.Array
+    oracle: jax.Array
+    stop_source: jax.Array
 
 
 @struct.dataclass
@@ -106,9 +135,16 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
     dmax = config.max_distractors
     dist = np.zeros((dmax, 3), np.float32)
     dvalid = np.zeros(dmax, bool)
+    n_pts = objects.SAMPLE_POINTS
+    tpts, tpv = objects.sample_points(ep.target.type, ep.target.pos, ep.target.yaw)
+    dpts, dpv = np.zeros((dmax, n_pts, 3), np.float32), np.zeros((dmax, n_pts), bool)
+    dsize, dsim = np.zeros((dmax, 2), np.float32), np.zeros(dmax, np.float32)
     for i, d in enumerate(ep.distractors[:dmax]):
         dist[i] = objects.object_centre(d.type, d.pos)
         dvalid[i] = True
+        dpts[i], dpv[i] = objects.sample_points(d.type, d.pos, d.yaw)
+        dsize[i] = objects.object_size(d.type)
+        dsim[i] = objects.similarity(ep.target.type, d.type)
     p = ep.reference_path
     pmax = bucket_size(len(p), config.path_bucket)
     ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
@@ -119,7 +155,12 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
         ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
         start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
-        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True))
+        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True),
+        target_points=jnp.asarray(tpts), target_points_valid=jnp.asarray(tpv),
+        target_size=jnp.asarray(objects.object_size(ep.target.type), jnp.float32),
+        distractor_points=jnp.asarray(dpts), distractor_points_valid=jnp.asarray(dpv),
+        distractor_size=jnp.asarray(dsize), distractor_similarity=jnp.asarray(dsim),
+        target_unseen=jnp.bool_(objects.get_type(ep.target.type).split == "unseen"))
 
 
 def bearing_direction(ep: Episode) -> np.ndarray:
@@ -155,15 +196,18 @@ class Environment:
         """Batch: depth views, then the rest per episode. The JAX caster runs under `lax.map`: its culling
         loops then stop per episode, not at the batch's slowest (measured ~2x faster than vmap), and an
         ended episode's slot costs nothing (its views are not used)."""
-        pos, yaw = state.uav.position, state.uav.yaw
-        if self.config.depth_backend == "mujoco":
-            depth = jax.vmap(self.depth_fn)(eps.host_id, pos, yaw)      # one host call for the batch
-        else:
-            res = self.config.resolution
-            blank = jnp.full((5, res, res), 100.0, jnp.float32)
-            depth = jax.lax.map(lambda x: jax.lax.cond(x[3], lambda: self.depth_fn(x[0], x[1], x[2]), lambda: blank),
-                                (eps.geoms, pos, yaw, state.active))
+        depth = self.render(eps, state.uav.position, state.uav.yaw, state.active)
         return jax.vmap(self._observation_one)(eps, state, depth)
+
+    def render(self, eps: EpisodeArrays, pos, yaw, active):
+        """Batch: the five depth views (B, 5, H, W) at positions pos (B, 3), yaws (B,); an inactive slot's
+        views are blank (100 m) with the JAX caster, which skips them."""
+        if self.config.depth_backend == "mujoco":
+            return jax.vmap(self.depth_fn)(eps.host_id, pos, yaw)      # one host call for the batch
+        res = self.config.resolution
+        blank = jnp.full((5, res, res), 100.0, jnp.float32)
+        return jax.lax.map(lambda x: jax.lax.cond(x[3], lambda: self.depth_fn(x[0], x[1], x[2]), lambda: blank),
+                           (eps.geoms, pos, yaw, active))
 
     def _observation_one(self, ep: EpisodeArrays, state: LoopState, depth) -> proposers.Observation:
         pos, yaw = state.uav.position, state.uav.yaw
@@ -203,39 +247,98 @@ class Environment:
         r = self.quad.body_radius
         hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
                                                  lambda: jnp.int32(-1)), (eps.geoms, positions, state.active))
-        return jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params)
+        views = None
+        if self.config.stuck:       # the views after the flight (a collided slot's are not used)
+            after = flight.UAVState(qpos=result.qpos, qvel=result.qvel)
+            if self.config.stuck_tiny_diff and not hasattr(obs, "depth"):
+                raise ValueError("stuck_tiny_diff needs the observation's depth views (obs.depth)")
+            views = (obs.depth if self.config.stuck_tiny_diff else None,
+                     self.render(eps, after.position, after.yaw, state.active & (hit < 0)))
+        return jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params, views)
+
+    def _objects(self, ep: EpisodeArrays) -> detector.DetectorObjects:
+        """The target and the distractors as the "baseline" detector's N = 1 + D objects."""
+        if ep.target_points is None:
+            raise ValueError('detector="baseline" needs the episode\'s object facts (target_points, ...): build '
+                             "the EpisodeArrays with episode_arrays")
+        cat = lambda a, b: jnp.concatenate([a[None], b])  # noqa: E731
+        return detector.DetectorObjects(
+            points=cat(ep.target_points, ep.distractor_points),
+            points_valid=cat(ep.target_points_valid, ep.distractor_points_valid),
+            size=cat(ep.target_size, ep.distractor_size), centre=cat(ep.target, ep.distractors),
+            present=cat(jnp.bool_(True), ep.distractor_valid),
+            similarity=cat(jnp.float32(1.0), ep.distractor_similarity))
+
+    def stuck_rules(self, position_before, end_pos, views):
+        """The baseline's `check_collision_by_depth` stuck rules for one episode (see `ttsjax.evaluation.loop`):
+        "close" (more than 10 % of any view's pixels at <= 1/2.55 m), "distance" (moved < 0.1 m), and with
+        stuck_tiny_diff "tiny diff" (mean |depth change| of the down view < 3/2.55 m). views: (depth before
+        (5, H, W) or None, depth after (5, H, W))."""
+        before, after = views
+        close = jnp.any(jnp.mean(after <= STUCK_CLOSE_DEPTH, axis=(1, 2)) > STUCK_CLOSE_SHARE)
+        stuck = close | (jnp.linalg.norm(end_pos - position_before) < STUCK_MIN_MOVE)
+        if self.config.stuck_tiny_diff:
+            stuck = stuck | (jnp.mean(jnp.abs(after[4] - before[4])) < STUCK_TINY_DIFF)
+        return stuck
 
     def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
-                    params: EvalParams):
+                    params: EvalParams, views=None):
         cfg = self.config
         collided = hit >= 0
         end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
         uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
         cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
-        target_seen, distractor_seen = detector.detect(
-            ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
-            jnp.float32(90.0), cfg.resolution, cfg.stop_range)
-        k_detect, k_false = jax.random.split(key)
-        detected = target_seen & (jax.random.uniform(k_detect) < params.detect_prob)
-        false_stop = distractor_seen & (jax.random.uniform(k_false) < params.false_stop_prob)
+        if cfg.detector == "oracle":
+            target_seen, distractor_seen = detector.detect(
+                ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
+                jnp.float32(90.0), cfg.resolution, cfg.stop_range)
+            k_detect, k_false = jax.random.split(key)
+            detected = target_seen & (jax.random.uniform(k_detect) < params.detect_prob)
+            false_stop = distractor_seen & (jax.random.uniform(k_false) < params.false_stop_prob)
+            source = jnp.where(detected, 0, jnp.where(false_stop, 1, -1)).astype(jnp.int32)
+        else:
+            det = detector.detect_baseline(key, ep.geoms, ep.owner, self._objects(ep), cam_pos, cam_mat,
+                                           params.detect_prob, params.false_stop_prob, params.detector,
+                                           cfg.stop_range)
+            detected, false_stop, source = det.target_stop, det.distractor_stop, det.source
         stop = ~collided & (detected | false_stop)
+        dist = jnp.linalg.norm(end_pos - ep.target)
+        step = state.step + 1
+        if cfg.no_progress_rule == "monotone":       # the last MONOTONE_FRAMES distances never decrease
+            n = MONOTONE_FRAMES
+            history = state.dist_history.at[step % n].set(dist)
+            last = history[(step - (n - 1) + jnp.arange(n)) % n]          # oldest first
+            no_progress = (step >= n - 1) & jnp.all(jnp.diff(last) >= 0)
+        else:
+            w = cfg.no_progress_window
+            past = state.dist_history[step % w]
+            no_progress = (step >= w) & (dist >= past)
+            history = state.dist_history.at[step % w].set(dist)
+        stuck = ~collided & self.stuck_rules(state.uav.position, end_pos, views) if cfg.stuck else False
+        if cfg.stuck or cfg.no_progress_rule == "monotone":
+            # the baseline applies these rules to the new observation before it reads the stop (update_metric
+            # skips an episode they ended), so a stop in the same decision does not count
+            stop = stop & ~stuck & ~(no_progress if cfg.no_progress_rule == "monotone" else False)
         near = jnp.linalg.norm(end_pos - ep.target) <= M.SUCCESS_RADIUS
         first_stop = stop & (state.stop_index < 0)
         stop_index = jnp.where(first_stop, state.step, state.stop_index)
         stop_position = jnp.where(first_stop, end_pos, state.stop_position)
         success = first_stop & near
-        dist = jnp.linalg.norm(end_pos - ep.target)
-        w = cfg.no_progress_window
-        step = state.step + 1
-        past = state.dist_history[step % w]
-        no_progress = (step >= w) & (dist >= past)
-        history = state.dist_history.at[step % w].set(dist)
-        term = jnp.where(collided, T_COLLISION, jnp.where(success, T_SUCCESS, jnp.where(
-            no_progress, T_NO_PROGRESS, jnp.where(step >= cfg.max_decisions, T_MAX_STEPS, TERM_RUNNING))))
+        rest = jnp.where(no_progress, T_NO_PROGRESS, jnp.where(step >= cfg.max_decisions, T_MAX_STEPS, TERM_RUNNING))
+        oracle = state.oracle
+        if cfg.early_end:       # a stop while the first stop was far (early_end) and an oracle success ends it
+            oracle = oracle | (jnp.linalg.norm(decision.waypoint - ep.target) <= M.SUCCESS_RADIUS)
+            early = (stop_index >= 0) & (jnp.linalg.norm(stop_position - ep.target) > M.SUCCESS_RADIUS)
+            rest = jnp.where(stop & early & oracle, T_STOPPED_FAR, rest)
+        term = jnp.where(success, T_SUCCESS, rest)
+        if cfg.stuck:
+            term = jnp.where(stuck, T_STUCK, term)
+        term = jnp.where(collided, T_COLLISION, term)
         new = LoopState(uav=uav, step=step, active=term == TERM_RUNNING, termination=term, stop_index=stop_index,
                         stop_position=stop_position,
-                        collision=state.collision | collided, tokens=state.tokens + decision.tokens,
-                        dist_history=history, key=state.key)
+                        collision=state.collision | collided | stuck, tokens=state.tokens + decision.tokens,
+                        dist_history=history, key=state.key, oracle=oracle,
+                        stop_source=jnp.where(first_stop, source, state.stop_source))
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
@@ -249,11 +352,13 @@ class Environment:
     def init(self, ep: EpisodeArrays, seed: int, index: int) -> LoopState:
         """Initial loop state of one episode; its random stream depends only on (seed, episode index)."""
         dist0 = jnp.linalg.norm(ep.start.qpos[:3] - ep.target)
+        n_hist = MONOTONE_FRAMES if self.config.no_progress_rule == "monotone" else self.config.no_progress_window
         return LoopState(uav=ep.start, step=jnp.int32(0), active=ep.real, termination=jnp.int32(TERM_RUNNING),
                          stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
                          collision=jnp.bool_(False), tokens=jnp.int32(0),
-                         dist_history=jnp.full(self.config.no_progress_window, dist0, jnp.float32),
-                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index))
+                         dist_history=jnp.full(n_hist, dist0, jnp.float32),
+                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index), oracle=jnp.bool_(False),
+                         stop_source=jnp.int32(-1))
 
     def pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""

@@ -11,7 +11,19 @@ Semantics follow the TravelUAV / OpenUAV baseline (see docs/results.md):
   logged path), SPL = max(0, L / max(L, P)); 0 when L <= 0.
 
 Metrics are decided from the geometry in the record (stop position, waypoints, path), never from the
-`termination` string, which is only reported (the `term_*` fractions).
+`termination` string, which is only reported (the `term_*` fractions) and read by the failure causes.
+
+Failure causes (`primary_cause`, metrics `cause_<name>` in %, summing to 100 % over any group): each episode
+gets the first that applies, in this order of precedence:
+  "success"      a success (as SR);
+  "false_stop"   the first stop was farther than 20 m from the target (the baseline's early end);
+  "missed_stop"  an oracle success (a waypoint within 20 m of the target) but the UAV never stopped;
+  "collision"    termination "collision";
+  "stuck"        termination "stuck" (the baseline's depth-based stuck rules, EvalConfig.stuck);
+  "no_progress"  termination "no_progress";
+  "max_steps"    everything else (termination "max_steps").
+So an episode that passed its target without stopping and later crashed counts as "missed_stop": the cause
+is what lost the success first-hand (the detector), not how the flight ended.
 
 Each kernel maps an `EpisodeBatch` (NumPy or JAX arrays, works under `jax.jit`) to
 `(value (B,) float, valid (B,) bool)`; `compute_metrics` averages the valid values per group and adds
@@ -31,7 +43,9 @@ import numpy as np
 from flax import struct
 
 SUCCESS_RADIUS = 20.0  # metres, 3-D, to the target centre (and the SPL path-length allowance)
-TERMINATIONS = ("success_stop", "collision", "no_progress", "max_steps")
+# Termination codes (index = the code); new codes are appended, so stored records stay readable.
+TERMINATIONS = ("success_stop", "collision", "no_progress", "max_steps", "stuck", "stopped_far")
+_FIRST_TERMINATIONS = TERMINATIONS[:4]  # the codes before the baseline rules (their term_* are default metrics)
 DIFFICULTIES = ("easy", "hard")
 
 
@@ -265,6 +279,32 @@ def tokens_per_decision(b):
     return b.tokens / xp.where(valid, b.decisions, 1.0), valid
 
 
+CAUSES = ("success", "false_stop", "missed_stop", "collision", "stuck", "no_progress", "max_steps")
+
+
+def primary_cause(b: EpisodeBatch):
+    """(B,) int index into CAUSES: each episode's primary failure cause (see the module docstring)."""
+    xp = _xp(b.target)
+    d, stopped = _stop_distance(b)
+    oracle = xp.any((_norm(xp, b.waypoints - b.target[:, None]) <= SUCCESS_RADIUS) & b.waypoint_mask, axis=1)
+    term = lambda name: b.termination == TERMINATIONS.index(name)  # noqa: E731
+    rules = [_success(b), stopped & (d > SUCCESS_RADIUS), oracle & ~stopped, term("collision"), term("stuck"),
+             term("no_progress")]
+    cause = xp.full(b.target.shape[0], len(CAUSES) - 1, xp.int32)
+    for k in range(len(rules) - 1, -1, -1):      # the first rule that applies wins
+        cause = xp.where(rules[k], k, cause)
+    return cause
+
+
+def _cause_fraction(k: int):
+    def kernel(b):
+        return (primary_cause(b) == k).astype(float), _all(b)
+
+    kernel.__name__ = f"cause_{CAUSES[k]}"
+    kernel.__doc__ = f"Fraction of episodes whose primary cause is {CAUSES[k]!r} (`primary_cause`)."
+    return kernel
+
+
 def _termination_fraction(code: int):
     def kernel(b):
         return (b.termination == code).astype(float), _all(b)
@@ -304,11 +344,17 @@ METRICS: dict[str, Metric] = {
     "decisions": Metric(decisions_per_episode, "decisions"),
     "tokens_per_decision": Metric(tokens_per_decision, "tokens"),
     **{f"term_{t}": Metric(_termination_fraction(i), "%", 100.0) for i, t in enumerate(TERMINATIONS)},
+    **{f"cause_{c}": Metric(_cause_fraction(k), "%", 100.0) for k, c in enumerate(CAUSES)},
 }
 
 DEFAULT_METRICS = (
     "SR", "OSR", "NE", "SPL", "NE_target", "SPL_shortest", "collision", "stopped_early",
-    *(f"term_{t}" for t in TERMINATIONS), "tokens", "decisions",
+    *(f"term_{t}" for t in _FIRST_TERMINATIONS), "tokens", "decisions",
+)
+# Reported besides DEFAULT_METRICS when a run uses any baseline rule (`settings.metric_names`): the new
+# termination codes and the failure causes.
+BASELINE_RULE_METRICS = (
+    *(f"term_{t}" for t in TERMINATIONS[len(_FIRST_TERMINATIONS):]), *(f"cause_{c}" for c in CAUSES),
 )
 
 

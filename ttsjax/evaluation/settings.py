@@ -18,17 +18,36 @@ from ttsjax.evaluation import metrics as M
 from ttsjax.policy import pipeline, registry
 from ttsjax.sim import assistant, flight
 from ttsjax.sim import depth as depth_lib
+from ttsjax.sim.detector import DetectorParams
 from ttsjax.sim.quadrotor import ControllerGains
 from ttsjax.world.episodes import MAX_DISTRACTORS
 
 TERM_RUNNING = -1
-TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps")
-T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS = range(4)
+TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps", "stuck", "stopped_far")
+T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS, T_STUCK, T_STOPPED_FAR = range(6)
+DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.detector)
+NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`."""
+    """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`.
+
+    The stop detector and the termination rules (what each does: `ttsjax.evaluation.loop`; the baseline's
+    rules they model: docs/protocol.md, "Stop detector and termination"); the defaults keep the original
+    behaviour:
+      detector: "oracle" (default: line of sight to the object's centre within stop_range) | "baseline"
+        (GroundingDINO's failure modes: apparent size, visibility, the box-size rule, depth at the box centre;
+        `ttsjax.sim.detector`, knobs `EvalParams.detector`).
+      no_progress_rule: "window" (default: the distance is not below the one `no_progress_window` decisions
+        ago) | "monotone" (the baseline's: the last 10 logged distances, the start's included, never
+        decrease).
+      stuck: False (default) | True: the baseline's depth-based stuck rules "close" and "distance" end the
+        episode "stuck", counted as a collision.
+      stuck_tiny_diff: False (default) | True: also its "tiny diff" rule (needs `stuck`).
+      early_end: False (default) | True: the baseline's early-end rule: a stop farther than 20 m from the
+        target ends the episode ("stopped_far") once an oracle success has happened (a waypoint within 20 m).
+    """
 
     proposer: str = "surrogate"
     p_max: int = 3
@@ -48,6 +67,11 @@ class EvalConfig:
     max_distractors: int = MAX_DISTRACTORS
     geom_bucket: int = 256
     path_bucket: int = 64
+    detector: str = "oracle"
+    no_progress_rule: str = "window"
+    stuck: bool = False
+    stuck_tiny_diff: bool = False
+    early_end: bool = False
 
     def __post_init__(self):
         if self.assistant not in assistant.LEVELS:
@@ -62,12 +86,32 @@ class EvalConfig:
             raise ValueError(f"resolution must be in 1..256, got {self.resolution}")
         if self.max_decisions < 1 or self.batch_size < 1:
             raise ValueError("max_decisions and batch_size must be >= 1")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"unknown detector {self.detector!r}; valid: {DETECTORS}")
+        if self.no_progress_rule not in NO_PROGRESS_RULES:
+            raise ValueError(f"unknown no_progress_rule {self.no_progress_rule!r}; valid: {NO_PROGRESS_RULES}")
+        for name in ("stuck", "stuck_tiny_diff", "early_end"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.stuck_tiny_diff and not self.stuck:
+            raise ValueError("stuck_tiny_diff=True needs stuck=True (it is one of the stuck rules)")
         pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode)
+
+    @property
+    def baseline_rules(self) -> bool:
+        """Whether any of the baseline's detector / termination options is on (then the results also report
+        the new termination codes and the failure causes: `metric_names`)."""
+        return (self.detector != "oracle" or self.no_progress_rule != "window" or self.stuck
+                or self.early_end)
 
 
 @struct.dataclass
 class EvalParams:
-    """Traced evaluator parameters: sweeping them never recompiles."""
+    """Traced evaluator parameters: sweeping them never recompiles. detect_prob: probability that a
+    detectable target is recognised per decision (the "baseline" detector's peak probability); false_stop_prob:
+    the same for a seen look-alike distractor (the baseline detector scales it by similarity ** sim_power);
+    detector: the "baseline" detector's knobs (`DetectorParams`, defaults reasoned, not fitted; unused by
+    the "oracle" detector)."""
 
     par: jax.Array
     ser: jax.Array
@@ -77,6 +121,14 @@ class EvalParams:
     max_speed: jax.Array = 2.0
     false_stop_prob: jax.Array = 0.0
     detect_prob: jax.Array = 0.6
+    detector: DetectorParams = DetectorParams()
+
+
+def metric_names(config: EvalConfig) -> tuple[str, ...]:
+    """The metrics a run of `config` reports: `metrics.DEFAULT_METRICS`, plus the new termination codes and the
+    failure causes (`metrics.BASELINE_RULE_METRICS`) when any baseline rule is on (a default run's
+    metrics.json stays as it was)."""
+    return M.DEFAULT_METRICS + (M.BASELINE_RULE_METRICS if config.baseline_rules else ())
 
 
 def stack_params(params: Sequence[EvalParams]) -> EvalParams:

@@ -299,3 +299,102 @@ def lookalikes(type_name: str, same_split: bool = False) -> tuple[str, ...]:
     ]
     own = [n for n in similar if CATALOGUE[n].split == obj.split]
     return tuple(own) if same_split else tuple(own + [n for n in similar if n not in own])
+
+
+# ---- facts the stop detector reads (ttsjax.sim.detector, detector="baseline") ---------------------------------
+
+SAMPLE_POINTS = 12  # S: sample points per object (the most parts a type has is 7; the rest is padding)
+
+
+def sample_points(type_name: str, pos, yaw: float, count: int = SAMPLE_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The object's sample points for visibility tests: the centre of each of its parts (geoms), in world
+    coordinates (metres), for the object's base centre `pos` (x, y, ground z) turned by `yaw` radians; the
+    same centres `object_geoms` places its geoms at.
+
+    Returns (points (count, 3) float32, valid (count,) bool): the part centres in the order of the type's
+    parts, then padding rows (the last part centre repeated, valid False). A type with more than `count`
+    parts keeps its first `count` (no catalogue type has more than 7; count defaults to `SAMPLE_POINTS`)."""
+    get_type(type_name)
+    parts = SHAPES[_BUILDER[type_name]][:count]
+    base = np.asarray(pos, float).reshape(3)
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = np.array([base + (c * x - s * y, s * x + c * y, z) for _, (x, y, z), _, _, _ in parts])
+    out = np.repeat(pts[-1:], count, 0)
+    out[: len(pts)] = pts
+    return out.astype(np.float32), np.arange(count) < len(pts)
+
+
+def _footprint_discs(parts: list[_Part]) -> list[tuple[float, float, float]]:
+    """The object's horizontal footprint (object frame) as discs (x, y, radius) whose union's convex hull is
+    the footprint's: a box's four corners (radius 0), a sphere or upright cylinder/capsule a disc, a lying
+    cylinder its rectangle's corners, a lying capsule the discs at its two ends."""
+    discs = []
+    for t, (x, y, _), size, axis, _ in parts:
+        if t == "box":
+            discs += [(x + sx * size[0], y + sy * size[1], 0.0) for sx in (-1, 1) for sy in (-1, 1)]
+        elif t == "sphere" or axis == "z":
+            discs.append((x, y, size[0]))
+        else:
+            r, half = size[0], size[1]
+            ax = (1.0, 0.0) if axis == "x" else (0.0, 1.0)
+            if t == "capsule":
+                discs += [(x + k * half * ax[0], y + k * half * ax[1], r) for k in (-1, 1)]
+            else:
+                along = [(k * half * ax[0], k * half * ax[1]) for k in (-1, 1)]
+                across = [(j * r * ax[1], j * r * ax[0]) for j in (-1, 1)]
+                discs += [(x + a[0] + b[0], y + a[1] + b[1], 0.0) for a in along for b in across]
+    return discs
+
+
+def object_size(type_name: str) -> tuple[float, float]:
+    """(width, height) in metres: width = the largest horizontal extent of the object (the diameter of its
+    footprint, i.e. the largest distance between two points of it, the same for every yaw: for a car the
+    diagonal of its body, 4.57 m), height = the top of the object above its base (`ObjectType.height`).
+    Exact for the catalogue's primitives: the largest of |c_i - c_j| + r_i + r_j over the footprint's discs."""
+    obj = get_type(type_name)
+    discs = _footprint_discs(SHAPES[_BUILDER[type_name]])
+    width = max(math.hypot(a[0] - b[0], a[1] - b[1]) + a[2] + b[2] for a in discs for b in discs)
+    return round(width, 4), obj.height
+
+
+# Shape classes for look-alike similarity: what an open-vocabulary detector prompted with one shape's name
+# would most plausibly also box. Every catalogue shape is in exactly one class.
+SHAPE_CLASSES: dict[str, tuple[str, ...]] = {
+    "vehicle": ("car",),
+    "container": ("trash bin", "barrel", "crate"),
+    "animal": ("sheep", "cow"),
+    "street furniture": ("fire hydrant", "traffic cone", "mailbox", "bench", "telephone booth",
+                         "vending machine", "parasol"),
+    "statue": ("statue",),
+    "ball": ("ball",),
+}
+_SHAPE_CLASS = {shape: cls for cls, shapes in SHAPE_CLASSES.items() for shape in shapes}
+SIMILARITY_COLOUR = 0.3  # weight of a shared colour
+SIMILARITY_SHAPE = 0.7   # weight of a shared shape (half of it for a shared shape class only)
+
+
+def shape_class(type_name: str) -> str:
+    """The shape class (a key of `SHAPE_CLASSES`) of a type."""
+    return _SHAPE_CLASS[get_type(type_name).shape]
+
+
+def similarity(a: str, b: str) -> float:
+    """Look-alike similarity of type `b` to type `a`, in [0, 1], symmetric:
+
+        1                                    a == b
+        0.3 * [same colour] + 0.7 * shape    otherwise, shape = 1 same shape, 0.5 same shape class, else 0.
+
+    So a same-shape other-colour type scores 0.7 (a white car for "red car": the category a detector is
+    prompted with), a same-colour type of the same class 0.65 (a blue barrel for "blue trash bin"), a
+    same-colour unrelated type 0.3, an unrelated type 0. No two
+    catalogue types share both colour and shape, so only a == b reaches 1."""
+    ta, tb = get_type(a), get_type(b)
+    if a == b:
+        return 1.0
+    if ta.shape == tb.shape:
+        shape = 1.0
+    elif _SHAPE_CLASS[ta.shape] == _SHAPE_CLASS[tb.shape]:
+        shape = 0.5
+    else:
+        shape = 0.0
+    return round(SIMILARITY_COLOUR * (ta.colour == tb.colour) + SIMILARITY_SHAPE * shape, 6)
