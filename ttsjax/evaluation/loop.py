@@ -21,6 +21,31 @@ When an episode ends (exactly, in this order of precedence, evaluated after each
   "no_progress"   the distance to the target is not smaller than it was `no_progress_window` decisions ago;
   "max_steps"     `max_decisions` decisions were taken.
 A terminal state is absorbing: the episode's state is frozen and masked out of every later decision.
+
+The baseline's rules, behind EvalConfig options (defaults off: the rules above; docs/protocol.md,
+"Stop detector and termination", lists each rule of TravelUAV's evaluation and what differs):
+  detector="baseline"      the stop detector models GroundingDINO's failure modes (`ttsjax.sim.detector`):
+                           too small or too hidden objects are missed, too close ones are discarded by the
+                           box-size rule, a box centre on the background misses, one on a nearer occluder
+                           stops far from the object; look-alikes fire in proportion to their similarity.
+  no_progress_rule="monotone"  "no_progress" when the distance to the target, logged once per decision
+                           starting with the start distance, has not decreased across the last 10 values
+                           (all 9 differences >= 0: `target_distance_increasing_for_10frames`; first possible
+                           after decision 9). Like the baseline, it is read before the stop: a stop in the
+                           decision it fires is ignored.
+  stuck=True               "stuck" (recorded as a collision) when, after a collision-free flight, more than
+                           10 % of the pixels of any of the five depth views are <= 1/2.55 m ("close"), or the
+                           UAV moved < 0.1 m during the decision ("distance"); with stuck_tiny_diff=True also
+                           when the mean |depth change| of the down view (the last view the baseline compares)
+                           is < 3/2.55 m ("tiny diff": it fires on level flight over flat ground). Read before
+                           the stop, like the baseline's check_collision_by_depth. Costs one more depth
+                           render per decision (the views after the flight).
+  early_end=True           "stopped_far": a stop while the first stop was farther than 20 m from the target
+                           (the baseline's early_end) and a commanded waypoint has come within 20 m of it
+                           (oracle success) ends the episode (the baseline's update_metric); without it such
+                           an episode flies on to no_progress / max_steps.
+Precedence with these: collision, stuck, success_stop, stopped_far, no_progress, max_steps (a "monotone"
+no-progress suppresses the decision's stop, so it effectively precedes success_stop).
 """
 
 
@@ -43,6 +68,7 @@ from ttsjax.evaluation.settings import (  # noqa: F401 - the evaluator's public 
     TERMINATIONS,
     EvalConfig,
     EvalParams,
+    metric_names,
     stack_params,
     take_params,
 )
@@ -260,7 +286,7 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
     todo = episodes
     if out_dir is not None:
         writer = R.RunWriter(out_dir, run_config or {"eval": dataclasses.asdict(config)}, resume=resume,
-                             overwrite=overwrite)
+                             overwrite=overwrite, metric_names=metric_names(config))
         done = writer.done_episode_ids()
         todo = [e for e in episodes if e.episode_id not in done]
     all_records: list[M.EpisodeRecord] = []
@@ -285,7 +311,7 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
         if writer is not None:
             metrics = writer.finalize()
         else:
-            metrics = M.compute_metrics(all_records) if all_records else {}
+            metrics = M.compute_metrics(all_records, metric_names(config)) if all_records else {}
     finally:
         if writer is not None:  # interrupted: unlock the folder, keep its committed parts for --resume
             writer.close()

@@ -249,7 +249,6 @@ def detect_baseline(key, geoms, owner, objs: DetectorObjects, cam_pos, cam_mat, 
     fired = jax.random.uniform(key, ov.prob.shape) < ov.prob
     hit = jnp.any(fired, axis=1)
     target_stop = hit[0]
-    d_hit = hit[1:]
-    distractor_stop = jnp.any(d_hit)
-    source = jnp.where(target_stop, 0, jnp.where(distractor_stop, jnp.argmax(d_hit) + 1, -1)).astype(jnp.int32)
+    distractor_stop = jnp.any(hit[1:])
+    source = jnp.where(jnp.any(hit), jnp.argmax(hit), -1).astype(jnp.int32)    # the first object that fired
     return BaselineDetection(target_stop=target_stop, distractor_stop=distractor_stop, source=source, views=ov)

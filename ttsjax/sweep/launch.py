@@ -128,6 +128,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
     """One group: one `run_many` call over every missing episode of its unfinished configurations."""
     from ttsjax.evaluation import loop as EV
     from ttsjax.evaluation import results as R
+    from ttsjax.evaluation.settings import metric_names
 
     host, writers = None, {}
     if group.host:
@@ -158,7 +159,8 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
                        "settings": c.settings,
                        "sweep": {"name": sweep.name, "configuration": c.name, "index": c.index,
                                  "group": group.id, "out_dir": str(sweep.out)}})
-            writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0)
+            writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0,
+                                      metric_names=metric_names(group.config))
             done = writers[ci].done_episode_ids()
             for k, e in enumerate(c.episodes):  # random stream: the position in its run, as `ttsjax run` has it
                 if e.episode_id in done:

@@ -17,11 +17,25 @@ def _split_metrics(metrics: dict, split: str) -> dict:
     return metrics.get(split) or metrics.get(split.upper()) or {}
 
 
+def cause_keys(metrics: dict) -> list[str]:
+    """The failure-cause metrics (`cause_*`, in their order) that any configuration's metrics report: a run
+    with a baseline rule on reports them (`ttsjax.evaluation.settings.metric_names`); summary.csv then has a
+    column per split for each."""
+    keys: list[str] = []
+    for m_all in metrics.values():
+        for m in (m_all or {}).values():
+            if isinstance(m, dict):
+                keys += [k for k in m if k.startswith("cause_") and not k.endswith(("_ci", "_n")) and k not in keys]
+    return keys
+
+
 def summary_rows(sweep: Sweep, metrics: dict) -> tuple[list[str], list[dict]]:
-    """(splits, rows): one row per configuration, its varied settings then per split the metrics."""
+    """(splits, rows): one row per configuration, its varied settings then per split the metrics (and the
+    failure causes, `cause_keys`, where reported)."""
     splits: list[str] = []
     for c in sweep.configs:
         splits += [s for s in c.splits if s not in splits]
+    causes = cause_keys(metrics)
     rows = []
     for c in sweep.configs:
         row: dict[str, Any] = {"configuration": c.name, **{k: c.varied[k] for k in sweep.varied_keys}}
@@ -33,6 +47,8 @@ def summary_rows(sweep: Sweep, metrics: dict) -> tuple[list[str], list[dict]]:
             ci = m.get("SR_ci") or [None, None]
             row[f"{s}_SR_lo"], row[f"{s}_SR_hi"] = ci[0], ci[1]
             row[f"{s}_n"] = m.get("n")
+            for key in causes:
+                row[f"{s}_{key}"] = m.get(key)
         rows.append(row)
     return splits, rows
 
@@ -47,6 +63,7 @@ def write_summary(sweep: Sweep, metrics: dict) -> list[dict]:
     for s in splits:
         keys += [f"{s}_{k}" for k, _ in SUMMARY_METRICS[:1]] + [f"{s}_SR_lo", f"{s}_SR_hi"]
         keys += [f"{s}_{k}" for k, _ in SUMMARY_METRICS[1:]] + [f"{s}_n"]
+        keys += [f"{s}_{k}" for k in cause_keys(metrics)]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(keys)
