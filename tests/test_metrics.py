@@ -64,6 +64,20 @@ def reference(r):
     }
     for t in M.TERMINATIONS:
         out[f"term_{t}"] = float(r.termination == t)
+    # the primary failure cause, first that applies (metrics.py docstring)
+    near_waypoint = any(dist(w, r.target) <= R for w in r.waypoints)
+    if success:
+        cause = "success"
+    elif stopped and d_stop > R:
+        cause = "false_stop"
+    elif near_waypoint and not stopped:
+        cause = "missed_stop"
+    elif r.termination in ("collision", "stuck", "no_progress"):
+        cause = r.termination
+    else:
+        cause = "max_steps"
+    for c in M.CAUSES:
+        out[f"cause_{c}"] = float(cause == c)
     return out, d_stop
 
 

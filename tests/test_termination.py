@@ -214,7 +214,7 @@ def test_metric_kernels_and_stored_columns_match_the_hand_values():
     assert metrics["SPL"] == pytest.approx(100 * 75.0 / 140.0 / 5)
     assert metrics["NE"] == pytest.approx((np.sqrt(125.0) + 10 + 125 + 75 + 5) / 5)
     assert metrics["collision"] == pytest.approx(20.0) and metrics["stopped_early"] == pytest.approx(20.0)
-    for t in EV.TERMINATIONS:
+    for t in EV.TERMINATIONS[:4]:      # the default metrics' codes (the baseline rules': test_baseline_rules)
         assert metrics[f"term_{t}"] == pytest.approx(100 * sum(r.termination == t for r in records) / 5), t
     assert metrics["decisions"] == pytest.approx((3 + 2 + 3 + 2 + 2) / 5)
 
