@@ -88,6 +88,7 @@ class World:
         p = self.params.replace(detect_prob=jnp.float32(detect), false_stop_prob=jnp.float32(false_stop))
         wp = jnp.asarray(end if waypoint is None else waypoint, jnp.float32)
         new, _, stop = self.finish(state, result, jnp.asarray(positions), jnp.int32(hit), wp, p, views)
+        assert stop.dtype == jnp.bool_ and new.collision.dtype == jnp.bool_        # not an int from ~False
         return new, bool(stop)
 
 

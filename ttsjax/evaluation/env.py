@@ -275,7 +275,8 @@ class Environment:
         stuck_tiny_diff "tiny diff" (mean |depth change| of the down view < 3/2.55 m). views: (depth before
         (5, H, W) or None, depth after (5, H, W))."""
         before, after = views
-        close = jnp.any(jnp.mean(after <= STUCK_CLOSE_DEPTH, axis=(1, 2)) > STUCK_CLOSE_SHARE)
+        pixels = after.shape[1] * after.shape[2]        # a count against 10 % of the count, as the baseline: exact
+        close = jnp.any(jnp.sum(after <= STUCK_CLOSE_DEPTH, axis=(1, 2)) > STUCK_CLOSE_SHARE * pixels)
         stuck = close | (jnp.linalg.norm(end_pos - position_before) < STUCK_MIN_MOVE)
         if self.config.stuck_tiny_diff:
             stuck = stuck | (jnp.mean(jnp.abs(after[4] - before[4])) < STUCK_TINY_DIFF)
@@ -314,11 +315,11 @@ class Environment:
             past = state.dist_history[step % w]
             no_progress = (step >= w) & (dist >= past)
             history = state.dist_history.at[step % w].set(dist)
-        stuck = ~collided & self.stuck_rules(state.uav.position, end_pos, views) if cfg.stuck else False
+        stuck = ~collided & self.stuck_rules(state.uav.position, end_pos, views) if cfg.stuck else jnp.bool_(False)
         if cfg.stuck or cfg.no_progress_rule == "monotone":
             # the baseline applies these rules to the new observation before it reads the stop (update_metric
             # skips an episode they ended), so a stop in the same decision does not count
-            stop = stop & ~stuck & ~(no_progress if cfg.no_progress_rule == "monotone" else False)
+            stop = stop & ~stuck & ~(no_progress & (cfg.no_progress_rule == "monotone"))
         near = jnp.linalg.norm(end_pos - ep.target) <= M.SUCCESS_RADIUS
         first_stop = stop & (state.stop_index < 0)
         stop_index = jnp.where(first_stop, state.step, state.stop_index)
