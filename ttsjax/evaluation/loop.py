@@ -64,6 +64,7 @@ from ttsjax.evaluation import metrics as M
 from ttsjax.evaluation import results as R
 from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_arrays  # noqa: F401
 from ttsjax.evaluation.settings import (  # noqa: F401 - the evaluator's public names, as before the split
+    STOP_DEFAULTS,
     TERM_RUNNING,
     TERMINATIONS,
     EvalConfig,
@@ -102,9 +103,10 @@ class Evaluator:
             raise ValueError(f"par={par}, ser={ser} must be within 1..p_max={self.config.p_max}, "
                              f"1..s_max={self.config.s_max}")
         prop = self.proposer.default_params() if self.proposer.jax_native else None
+        detect, false_stop = STOP_DEFAULTS[self.config.detector]
         return EvalParams(par=jnp.int32(par), ser=jnp.int32(ser), score=pipeline.ScoreParams(), proposer=prop,
-                          gains=ControllerGains(), max_speed=jnp.float32(2.0), false_stop_prob=jnp.float32(0.0),
-                          detect_prob=jnp.float32(0.6))
+                          gains=ControllerGains(), max_speed=jnp.float32(2.0), false_stop_prob=jnp.float32(false_stop),
+                          detect_prob=jnp.float32(detect))
 
     def step_batch(self, eps: EpisodeArrays, state: LoopState, params: EvalParams, slot_config):
         """One decision for the whole batch (JAX-native proposer): observe, decide, act. `params` is stacked

@@ -26,6 +26,12 @@ TERM_RUNNING = -1
 TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps", "stuck", "stopped_far")
 T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS, T_STUCK, T_STOPPED_FAR = range(6)
 DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.detector)
+# EvalParams (detect_prob, false_stop_prob) defaults per detector. "baseline": a large, fully visible target is
+# found with probability 0.9 per decision it is in view (GroundingDINO at box threshold 0.6 misses some clear
+# views); a look-alike identical to the target (similarity 1) would be taken for it as readily (0.9, scaled by
+# similarity ** sim_power, size and visibility). Reasoned, not fitted (issue 14 fits them). "oracle": the
+# legacy values (a visible target recognised with probability 0.6, no false stops).
+STOP_DEFAULTS = {"baseline": (0.9, 0.9), "oracle": (0.6, 0.0)}
 NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
 
 
@@ -34,19 +40,23 @@ class EvalConfig:
     """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`.
 
     The stop detector and the termination rules (what each does: `ttsjax.evaluation.loop`; the baseline's
-    rules they model: docs/protocol.md, "Stop detector and termination"); the defaults keep the original
-    behaviour:
-      detector: "oracle" (default: line of sight to the object's centre within stop_range) | "baseline"
-        (GroundingDINO's failure modes: apparent size, visibility, the box-size rule, depth at the box centre;
-        `ttsjax.sim.detector`, knobs `EvalParams.detector`).
-      no_progress_rule: "window" (default: the distance is not below the one `no_progress_window` decisions
-        ago) | "monotone" (the baseline's: the last 10 logged distances, the start's included, never
-        decrease).
-      stuck: False (default) | True: the baseline's depth-based stuck rules "close" and "distance" end the
+    rules they model: docs/protocol.md, "Stop detector and termination"). The defaults are the "baseline"
+    protocol (`ttsjax.evaluation.protocol`); `EvalConfig(**protocol.PROTOCOLS["legacy"]["config"])` gives the
+    rules of ttsjax before 2026-12-15:
+      detector: "baseline" (default: GroundingDINO's failure modes: apparent size, visibility, the box-size
+        rule, depth at the box centre; `ttsjax.sim.detector`, knobs `EvalParams.detector`) | "oracle" (line of
+        sight to the object's centre within stop_range).
+      no_progress_rule: "monotone" (default, the baseline's: the last 10 logged distances, the start's
+        included, never decrease) | "window" (the distance is not below the one `no_progress_window`
+        decisions ago).
+      stuck: True (default) | False: the baseline's depth-based stuck rules "close" and "distance" end the
         episode "stuck", counted as a collision.
-      stuck_tiny_diff: False (default) | True: also its "tiny diff" rule (needs `stuck`).
-      early_end: False (default) | True: the baseline's early-end rule: a stop farther than 20 m from the
+      stuck_tiny_diff: False (default) | True: also its "tiny diff" rule (needs `stuck`; docs/protocol.md says
+        why it is off).
+      early_end: True (default) | False: the baseline's early-end rule: a stop farther than 20 m from the
         target ends the episode ("stopped_far") once an oracle success has happened (a waypoint within 20 m).
+      perception: "apparent" (default: the surrogate recognises what its views show, `ttsjax.policy.perception`)
+        | "range" (anything within 40 m with a clear centre pixel).
     """
 
     proposer: str = "surrogate"
@@ -56,7 +66,7 @@ class EvalConfig:
     goal_mode: str = "oracle"
     assistant: str = "L1"
     safety_notice: bool = True
-    perception: str = "range"        # the surrogate's perception mode: "range" or "apparent" (proposers.SurrogateVLM)
+    perception: str = "apparent"     # the surrogate's perception mode: "apparent" or "range" (proposers.SurrogateVLM)
     depth_backend: str = "jax"
     resolution: int = 16
     engine: str = "mjx"
@@ -68,11 +78,11 @@ class EvalConfig:
     max_distractors: int = MAX_DISTRACTORS
     geom_bucket: int = 256
     path_bucket: int = 64
-    detector: str = "oracle"
-    no_progress_rule: str = "window"
-    stuck: bool = False
+    detector: str = "baseline"
+    no_progress_rule: str = "monotone"
+    stuck: bool = True
     stuck_tiny_diff: bool = False
-    early_end: bool = False
+    early_end: bool = True
 
     def __post_init__(self):
         if self.assistant not in assistant.LEVELS:
