@@ -1,19 +1,21 @@
-"""Check that the built-in default run (`ttsjax run`: the ci subsets, surrogate VLM, Par 3 Ser 2) still gives the
-committed reference results, byte for byte.
+"""Check that the built-in default run under the legacy protocol (`ttsjax run --protocol legacy`: the ci subsets,
+surrogate VLM, Par 3 Ser 2, the rules before the protocol work) still gives the committed reference results.
 
-    python experiments/check_default_run.py            # run the default, compare with results/reference/default_run/
+    python experiments/check_default_run.py            # run it, compare with results/reference/default_run/
     python experiments/check_default_run.py --write    # (re)write the reference from this checkout
 
-The reference was written by this script at the commit before the package layout (issue 11) and is compared
-after every refactor that must not change behaviour. `metrics.json` must match byte for byte; `episodes.parquet`
-must hold an equal table (its bytes are compared too and reported: they also carry the pyarrow version that wrote
-them, so a different pyarrow alone changes them). Exit 0 when identical, 1 otherwise, with what differs.
+The reference was written by this script at the commit before the package layout (issue 11), when these rules
+were the default, and is compared after every change that must not change the legacy protocol's behaviour. Every
+value of the reference's `metrics.json` must be equal (later versions may add metrics); `episodes.parquet` must
+hold the reference's columns with equal values (later versions may add columns; its bytes are reported too:
+they also carry the pyarrow version that wrote them). Exit 0 when identical, 1 otherwise, with what differs.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import shutil
 import subprocess
 import sys
@@ -22,11 +24,12 @@ from pathlib import Path
 
 REFERENCE = Path(__file__).resolve().parents[1] / "results" / "reference" / "default_run"
 FILES = ("metrics.json", "episodes.parquet")
+ARGS = ("--protocol", "legacy")
 
 
 def run_default(out: Path) -> None:
     """The README's main job, as a user runs it: `ttsjax run` with no options but a results folder."""
-    subprocess.run([sys.executable, "-m", "ttsjax.cli", "run", "--out", str(out), "--quiet"], check=True,
+    subprocess.run([sys.executable, "-m", "ttsjax.cli", "run", *ARGS, "--out", str(out), "--quiet"], check=True,
                    stdout=subprocess.DEVNULL)
 
 
@@ -49,16 +52,29 @@ def compare(run: Path, reference: Path = REFERENCE) -> list[str]:
     import pyarrow.parquet as pq
 
     problems = []
-    if (run / "metrics.json").read_bytes() != (reference / "metrics.json").read_bytes():
-        problems.append("metrics.json differs")
+    read = lambda folder: json.loads((folder / "metrics.json").read_text())  # noqa: E731
+    diff = differing(read(run), read(reference))
+    if diff:
+        problems.append(f"metrics.json differs at {diff[:5]}")
     got, want = pq.read_table(run / "episodes.parquet"), pq.read_table(reference / "episodes.parquet")
-    if got.schema != want.schema:
-        problems.append(f"episodes.parquet: schema {got.schema} != reference {want.schema}")
-    else:
-        cols = [c for c in want.column_names if not same(got[c].to_pylist(), want[c].to_pylist())]
-        if cols:
-            problems.append(f"episodes.parquet: columns {cols} differ")
+    missing = [c for c in want.column_names if c not in got.column_names]
+    if missing:
+        problems.append(f"episodes.parquet: columns {missing} missing")
+    cols = [c for c in want.column_names if c in got.column_names and (
+        got.schema.field(c).type != want.schema.field(c).type or not same(got[c].to_pylist(), want[c].to_pylist()))]
+    if cols:
+        problems.append(f"episodes.parquet: columns {cols} differ")
     return problems
+
+
+def differing(got, want, path: str = "") -> list[str]:
+    """Key paths where `want` (the reference) has a value that `got` lacks or holds differently; keys only in
+    `got` are allowed (metrics added later)."""
+    if isinstance(want, dict):
+        if not isinstance(got, dict):
+            return [path or "/"]
+        return [p for k in want for p in (differing(got[k], want[k], f"{path}/{k}") if k in got else [f"{path}/{k}"])]
+    return [] if same(got, want) else [path or "/"]
 
 
 def main(argv=None) -> int:

@@ -1,5 +1,6 @@
-"""The built-in default run (`ttsjax run`) against the reference committed before the package layout
-(results/reference/default_run/, written by experiments/check_default_run.py at the commit before it).
+"""The built-in default run under the legacy protocol (`ttsjax run --protocol legacy`) against the reference
+committed before the package layout (results/reference/default_run/, written by experiments/check_default_run.py
+at the commit before it, when these rules were the default).
 
 The byte-for-byte check is the script (`python experiments/check_default_run.py`); here the discrete outcomes
 must be exactly the reference's and the floats within 1e-9 relative, so a refactor that changes behaviour fails
@@ -40,14 +41,23 @@ def _close(a, b) -> bool:
 
 def test_default_run_matches_the_reference(tmp_path):
     out = tmp_path / "run"
-    assert cli.main(["run", "--out", str(out), "--quiet"]) == 0
+    assert cli.main(["run", *_check_script().ARGS, "--out", str(out), "--quiet"]) == 0
     got, want = pq.read_table(out / "episodes.parquet"), pq.read_table(REF / "episodes.parquet")
-    assert got.schema == want.schema
+    for col in want.column_names:
+        assert got.schema.field(col).type == want.schema.field(col).type, col
     for col in DISCRETE:
         assert got[col].to_pylist() == want[col].to_pylist(), col
     for col in set(want.column_names) - set(DISCRETE):
         assert _close(got[col].to_pylist(), want[col].to_pylist()), col
-    assert _close(json.loads((out / "metrics.json").read_text()), json.loads((REF / "metrics.json").read_text()))
+    metrics, ref = json.loads((out / "metrics.json").read_text()), json.loads((REF / "metrics.json").read_text())
+    assert _close(_only(metrics, ref), ref)
+
+
+def _only(got, want):
+    """`got` restricted to the keys of `want`, recursively (metrics added after the reference are ignored)."""
+    if isinstance(want, dict) and isinstance(got, dict):
+        return {k: _only(got[k], want[k]) if k in got else None for k in want}
+    return got
 
 
 def test_the_check_script_sees_a_changed_value(tmp_path):
@@ -64,5 +74,5 @@ def test_the_check_script_sees_a_changed_value(tmp_path):
     ne[3] += 1e-6
     pq.write_table(table.set_column(table.column_names.index("ne"), "ne", pa.array(ne)), run / "episodes.parquet")
     assert check.compare(run, REF) == ["episodes.parquet: columns ['ne'] differ"]
-    (run / "metrics.json").write_text((REF / "metrics.json").read_text().replace("25.0", "25.00", 1))
-    assert "metrics.json differs" in check.compare(run, REF)
+    (run / "metrics.json").write_text((REF / "metrics.json").read_text().replace("25.0", "25.5", 1))
+    assert any(p.startswith("metrics.json differs") for p in check.compare(run, REF))

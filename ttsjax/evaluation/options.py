@@ -26,7 +26,7 @@ class SettingsError(ValueError):
 class Option:
     """One option. kind: one of KINDS; nullable: None is its default (the option may be left unset);
     low / high: the valid interval (None: unbounded), low_open / high_open: whether that end is excluded;
-    cli: whether `ttsjax run` has the flag (p_max, s_max, detect_prob are grid keys only); group: "vlm" for the
+    cli: whether `ttsjax run` has the flag (p_max, s_max are grid keys only); group: "vlm" for the
     real-VLM options (their own help section)."""
 
     name: str
@@ -111,6 +111,9 @@ class RunOptions:
     episodes: int | None = opt("posint", None, "episodes", "first N episodes of each split")
     proposer: str = opt("str", "surrogate", "static",
                         "surrogate, random, fixed, straight, cma (sampled), cma_greedy (docs/learned.md)")
+    protocol: str = opt("str", "baseline", "static", "evaluation rules: baseline (TravelUAV's, no oracles) or "
+                        "legacy (ttsjax before 2026-12-15: oracle stop detector, look-ahead hint); "
+                        "docs/protocol.md", choices=("baseline", "legacy"))
     par: int = opt("posint", 3, "traced", "parallel candidates N")
     ser: int = opt("posint", 2, "traced", "serial refinement rounds M (1 = none)")
     safety: str = opt("str", "paper", "static", "paper, corridor, geometric")
@@ -119,7 +122,16 @@ class RunOptions:
     alpha: float = opt("float", 10.0, "traced", "progress scale alpha, metres", **POSITIVE)
     roi: float = opt("float", 0.5, "traced", "central fraction of each depth view for d_safe",
                      low=0.0, high=1.0, low_open=True)
-    assistant: str = opt("str", "L1", "static", "L1, L2, L3, none")
+    assistant: str | None = opt("str", None, "static", "hint level: L1, L2 (the baseline's), L3, none, "
+                                "L1_lookahead, L2_lookahead (legacy); default: the protocol's")
+    detector: str | None = opt("str", None, "static", "stop detector: baseline (GroundingDINO's failure modes) "
+                               "or oracle (exact, the target only); default: the protocol's",
+                               choices=("baseline", "oracle"))
+    perception: str | None = opt("str", None, "static", "surrogate perception: apparent (size and visibility in "
+                                 "the views) or range (40 m); default: the protocol's", choices=("apparent", "range"))
+    no_progress_rule: str | None = opt("str", None, "static", "monotone (the baseline's: 10 distances never "
+                                       "decreasing) or window; default: the protocol's",
+                                       choices=("monotone", "window"))
     no_safety_notice: bool = opt("bool", False, "static", "omit the safety notice from the first prompt")
     reflection: str = opt("str", "helps", "traced", "surrogate refinement regime", choices=("helps", "neutral"))
     depth_backend: str = opt("str", "jax", "static", "jax or mujoco")
@@ -129,8 +141,11 @@ class RunOptions:
     max_speed: float = opt("float", 2.0, "traced", "flight speed cap, m/s", **POSITIVE)
     decision_time: float = opt("float", 5.0, "static", "seconds flown per decision",
                                 **POSITIVE, high=MAX_DECISION_TIME)
-    false_stop_prob: float = opt("float", 0.0, "traced",
-                                 "probability that a visible look-alike distractor triggers a stop", **PROBABILITY)
+    false_stop_prob: float | None = opt("float", None, "traced", "probability that a fully visible, identical "
+                                        "look-alike triggers a stop (scaled by size, visibility and similarity); "
+                                        "default: the protocol's", **PROBABILITY)
+    detect_prob: float | None = opt("float", None, "traced", "probability that the detector finds a large, fully "
+                                    "visible target; default: the protocol's", **PROBABILITY)
     batch_size: int = opt("posint", 64, "static")
     seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
@@ -160,10 +175,9 @@ class RunOptions:
     replay: str | None = opt("str", None, "host", "record to answer from (--vlm replay)", group="vlm")
     replay_match: str = opt("str", "request", "host", "request: rebuild requests bit-for-bit; call: match by "
                             "episode/step/round (no GL)", choices=("request", "call"), group="vlm")
-    # grid keys only: the compiled program's maxima (default: the group's largest par / ser), the detector
+    # grid keys only: the compiled program's maxima (default: the group's largest par / ser)
     p_max: int | None = opt("posint", None, "static", cli=False)
     s_max: int | None = opt("posint", None, "static", cli=False)
-    detect_prob: float | None = opt("float", None, "traced", cli=False, **PROBABILITY)
 
 
 def options() -> dict[str, Option]:

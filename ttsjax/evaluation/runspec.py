@@ -53,13 +53,19 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
     """The static `EvalConfig` of the options (p_max / s_max default to par / ser); its validators raise
     ValueError (or KeyError) naming the bad value."""
     from ttsjax.evaluation import loop as EV
+    from ttsjax.evaluation import protocol
 
+    rules = protocol.config_overrides(args.protocol, {k: getattr(args, k, None) for k in PROTOCOL_OPTIONS})
     return EV.EvalConfig(
         proposer=args.proposer, p_max=p_max or args.par, s_max=s_max or args.ser, safety=args.safety,
-        goal_mode=args.goal_mode, assistant=args.assistant, safety_notice=not args.no_safety_notice,
+        goal_mode=args.goal_mode, safety_notice=not args.no_safety_notice,
         depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
         decision_time=args.decision_time, max_decisions=args.max_decisions,
-        batch_size=min(args.batch_size, max(n_items, 1)))
+        batch_size=min(args.batch_size, max(n_items, 1)), **rules)
+
+
+# The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`).
+PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule")
 
 
 def value_problems(args, cli_names: bool = True) -> list[str]:
@@ -88,10 +94,16 @@ def eval_params(ev, args):
     knobs = getattr(args, "surrogate", None) or {}
     if knobs:
         prop = prop.replace(**{k: jnp.float32(v) for k, v in knobs.items()})
-    detect = getattr(args, "detect_prob", None)
+    from ttsjax.evaluation import protocol
+
+    preset = protocol.param_defaults(args.protocol)
+    stops = {}
+    for key in ("detect_prob", "false_stop_prob"):   # set > the protocol's > the evaluator's default
+        value = getattr(args, key, None)
+        value = preset.get(key) if value is None else value
+        stops[key] = getattr(params, key) if value is None else jnp.float32(value)
     return params.replace(
-        proposer=prop, max_speed=jnp.float32(args.max_speed), false_stop_prob=jnp.float32(args.false_stop_prob),
-        detect_prob=params.detect_prob if detect is None else jnp.float32(detect),
+        proposer=prop, max_speed=jnp.float32(args.max_speed), **stops,
         score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
                                    roi=jnp.float32(args.roi)))
 
@@ -126,7 +138,8 @@ def run_config(args, splits, eps, config, ev, host, params, out, command: str = 
         "command": command, "splits": splits, "episodes_per_split": args.episodes,
         "episode_ids_hash": ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
         "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
-        "max_speed": args.max_speed, "false_stop_prob": args.false_stop_prob, "seed": args.seed,
+        "max_speed": args.max_speed, "protocol": args.protocol,
+        "false_stop_prob": float(params.false_stop_prob), "detect_prob": float(params.detect_prob), "seed": args.seed,
         "eval": dataclasses.asdict(config), "proposer_params": params_dict(params.proposer),
         "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
         "checkpoint": checkpoint_info(ev.proposer),

@@ -153,9 +153,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
             folder = sweep.out / c.name
             rc = runspec.run_config(c.args(), c.splits, c.episodes, group.config, ev, host, params[ci], folder,
                             command="ttsjax sweep")
-            detect = c.settings["detect_prob"]
-            rc.update({"detect_prob": round(float(params[ci].detect_prob), 6) if detect is None else detect,
-                       "settings": c.settings,
+            rc.update({"settings": c.settings,
                        "sweep": {"name": sweep.name, "configuration": c.name, "index": c.index,
                                  "group": group.id, "out_dir": str(sweep.out)}})
             writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0)

@@ -37,7 +37,7 @@ MAX_CONFIGURATIONS = 10_000
 @functools.lru_cache(maxsize=1)
 def run_options() -> dict[str, Option]:
     """Every key a grid may set: the `RunOptions` fields but the sweep-level ones (`ttsjax run`'s options,
-    then p_max, s_max and detect_prob). `surrogate.<field>` keys are handled apart (`surrogate_fields`)."""
+    then p_max and s_max). `surrogate.<field>` keys are handled apart (`surrogate_fields`)."""
     return {k: o for k, o in OPTIONS.items() if o.role != "sweep"}
 
 

@@ -1,0 +1,55 @@
+"""Evaluation protocols: named presets of the static settings and traced defaults that decide what an agent is
+given and when an episode ends. One name selects them all, so a table row names its protocol and an old table
+can be regenerated exactly.
+
+  "baseline" (the default): TravelUAV's own evaluation rules, read from its code (docs/protocol.md):
+      the L1 hint of `Assist.get_assist_notice_with_gt` at every decision; a stop detector with the failure
+      modes of GroundingDINO on the 1024^2 front and down images (apparent size, visible fraction, the box-size
+      rule, the depth at the box centre, look-alike false stops); the surrogate recognises what its 256^2 views
+      show (apparent size, visible fraction, similarity); the 10-value monotone distance rule; the "stuck" rules
+      of `check_collision_by_depth` (as collisions); the early-end rule of `update_metric`.
+  "legacy": ttsjax before the protocol work (results up to 2026-12-14): an exact ray-test stop detector
+      (18 m, the target only, recognised with probability 0.6), the hint toward the reference path point 10 m
+      ahead, range-based perception (40 m), the "no closer than 10 decisions ago" rule, no stuck rules, no false
+      stops. Oracles a real VLM never has: a stop is then always a success.
+
+`PROTOCOLS[name]` is {"config": EvalConfig field overrides, "params": EvalParams defaults}. An option the user
+sets explicitly (e.g. `--assistant L3`) overrides its protocol's value; `config.json` records the protocol and
+every resolved field.
+"""
+
+from __future__ import annotations
+
+PROTOCOLS: dict[str, dict] = {
+    "baseline": {
+        "config": dict(assistant="L1", detector="baseline", perception="apparent", no_progress_rule="monotone",
+                       stuck=True),
+        "params": {},   # the evaluator's defaults (Evaluator.default_params) are the baseline protocol's
+    },
+    "legacy": {
+        "config": dict(assistant="L1_lookahead", detector="oracle", perception="range", no_progress_rule="window",
+                       stuck=False),
+        "params": dict(detect_prob=0.6, false_stop_prob=0.0),
+    },
+}
+DEFAULT_PROTOCOL = "baseline"
+
+
+def protocol(name: str) -> dict:
+    """The preset `name`; ValueError names the valid ones."""
+    try:
+        return PROTOCOLS[name]
+    except KeyError:
+        raise ValueError(f"unknown protocol {name!r}; valid: {', '.join(PROTOCOLS)}") from None
+
+
+def config_overrides(name: str, explicit: dict) -> dict:
+    """EvalConfig overrides of protocol `name`, with the explicitly set options (`explicit`, None = unset) on top."""
+    out = dict(protocol(name)["config"])
+    out.update({k: v for k, v in explicit.items() if v is not None})
+    return out
+
+
+def param_defaults(name: str) -> dict:
+    """Traced defaults of protocol `name` ({EvalParams field: value}); the evaluator's own defaults otherwise."""
+    return dict(protocol(name)["params"])
