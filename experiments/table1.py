@@ -24,6 +24,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax.numpy as jnp  # noqa: E402
 
 from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.evaluation import protocol  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
 
 SPLITS = ("ts", "uo", "um")
@@ -37,28 +38,40 @@ PAPER = {  # NE, SR, OSR, SPL per split (REFERENCE.md)
     "Ours (Par 3, Ser 2)": {"ts": (106.32, 24.96, 47.39, 20.93), "uo": (121.11, 25.76, 43.08, 22.66),
                             "um": (135.58, 6.26, 16.81, 5.26)},
 }
-METHODS = [  # (row label, paper row, proposer, par, ser, safety, assistant)
-    ("Random", "Random", "random", 1, 1, "paper", "L1"),
-    ("Fixed Action", "Fixed Action", "fixed", 1, 1, "paper", "L1"),
-    ("Fixed Action, instruction keywords only (no hints)", None, "fixed", 1, 1, "paper", "none"),
-    ("Straight-to-goal (privileged)", None, "straight", 1, 1, "paper", "L1"),
-    ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper", "L1"),
-    ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper", "L1"),
-    ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor", "L1"),
-    ("CMA (learned here), greedy (Par 1, Ser 1)", "CMA", "cma_greedy", 1, 1, "paper", "L1"),
-    ("CMA, ERS (Par 3, Ser 2), sampled", None, "cma", 3, 2, "paper", "L1"),
-    ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety", None, "cma", 3, 2, "corridor", "L1"),
-    ("CMA, ERS (Par 3, Ser 2), sampled, weights fitted on train", None, "cma", 3, 2, "paper", "L1", "fitted"),
-    ("CMA, ERS (Par 3, Ser 2), sampled, corridor, weights fitted on train", None, "cma", 3, 2, "corridor", "L1",
-     "fitted"),
+# (row label, paper row, proposer, par, ser, safety, assistant, goal mode[, "fitted"]). The paper uses the L1
+# assistant throughout; rows with assistant "none" are the same method without hints. Goal mode matters only
+# where the score chooses (Par or Ser > 1). The paper's hint-free Fixed Action row is "keywords only".
+METHODS = [
+    ("Random", "Random", "random", 1, 1, "paper", "none", "oracle"),
+    ("Fixed Action, instruction keywords only (no hints)", "Fixed Action", "fixed", 1, 1, "paper", "none", "oracle"),
+    ("Fixed Action following the L1 hints (not the paper's row)", None, "fixed", 1, 1, "paper", "L1", "oracle"),
+    ("Straight-to-goal (privileged)", None, "straight", 1, 1, "paper", "none", "oracle"),
+    ("Surrogate, single pass (Par 1, Ser 1)", "TravelUAV (Par 1, Ser 1)", "surrogate", 1, 1, "paper", "L1",
+     "oracle"),
+    ("Surrogate, single pass (Par 1, Ser 1), no hints", None, "surrogate", 1, 1, "paper", "none", "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2)", "Ours (Par 3, Ser 2)", "surrogate", 3, 2, "paper", "L1", "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), no hints", None, "surrogate", 3, 2, "paper", "none", "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), bearing goal", None, "surrogate", 3, 2, "paper", "L1", "bearing"),
+    ("Surrogate, ERS (Par 3, Ser 2), bearing goal, no hints", None, "surrogate", 3, 2, "paper", "none", "bearing"),
+    ("Surrogate, ERS (Par 3, Ser 2), paper_view safety", None, "surrogate", 3, 2, "paper_view", "L1", "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), paper_view safety, bearing goal", None, "surrogate", 3, 2, "paper_view", "L1",
+     "bearing"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety", None, "surrogate", 3, 2, "corridor", "L1", "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety, bearing goal", None, "surrogate", 3, 2, "corridor", "L1",
+     "bearing"),
+    ("CMA (learned here), greedy (Par 1, Ser 1)", "CMA", "cma_greedy", 1, 1, "paper", "L1", "oracle"),
+    ("CMA (learned here), greedy (Par 1, Ser 1), no hints", None, "cma_greedy", 1, 1, "paper", "none", "oracle"),
+    ("CMA, ERS (Par 3, Ser 2), sampled", None, "cma", 3, 2, "paper", "L1", "oracle"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety", None, "cma", 3, 2, "corridor", "L1", "oracle"),
 ]
+LEGACY_LEVELS = {"L1": "L1_lookahead", "L2": "L2_lookahead"}   # the hint levels under --protocol legacy
 SCORE_FIT = Path("results/cma/score_fit.json")  # written by `python experiments/train_cma.py --fit-score-only`
 
 
 def score_params(ev, method, safety):
     """The run's score parameters: the paper's, or weights and alpha fitted on train poses (docs/learned.md)."""
     params = ev.default_params(method[3], method[4])
-    if len(method) < 8:
+    if len(method) < 9:
         return params
     fit = json.loads(SCORE_FIT.read_text())[safety]
     return params.replace(score=params.score.replace(weights=jnp.asarray(fit["weights_normalised"], jnp.float32),
@@ -83,22 +96,31 @@ def main():
     ap.add_argument("--resolution", type=int, default=16)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--protocol", default="baseline", choices=sorted(protocol.PROTOCOLS),
+                    help="evaluation rules (docs/protocol.md); legacy regenerates the tables before 2026-12-15")
+    ap.add_argument("--only", default=None, help="comma-separated row numbers (1-based) to run, default all")
     ap.add_argument("--out", default="results/table1")
     args = ap.parse_args()
+    preset = protocol.protocol(args.protocol)
+    methods = METHODS if args.only is None else [METHODS[int(i) - 1] for i in args.only.split(",")]
     out = Path(args.out)
     eps = []
     for s in SPLITS:
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     rows, timings = [], {}
-    for method in METHODS:
-        label, paper_row, proposer, par, ser, safety, level = method[:7]
-        config = EV.EvalConfig(proposer=proposer, p_max=par, s_max=ser, safety=safety, engine=args.engine,
-                               resolution=args.resolution, batch_size=args.batch_size, assistant=level)
+    for method in methods:
+        label, paper_row, proposer, par, ser, safety, level, goal = method[:8]
+        rules = dict(preset["config"])
+        rules["assistant"] = LEGACY_LEVELS.get(level, level) if args.protocol == "legacy" else level
+        config = EV.EvalConfig(proposer=proposer, p_max=par, s_max=ser, safety=safety, goal_mode=goal,
+                               engine=args.engine, resolution=args.resolution, batch_size=args.batch_size, **rules)
         ev = EV.Evaluator(config)
-        params = score_params(ev, method, safety)
-        run_config = {"method": label, "eval": dataclasses.asdict(config), "par": par, "ser": ser,
-                      "episodes_per_split": args.episodes, "seed": args.seed}
-        if len(method) > 7:
+        params = score_params(ev, method, safety).replace(
+            **{k: jnp.float32(v) for k, v in preset["params"].items()})
+        run_config = {"method": label, "protocol": args.protocol, "eval": dataclasses.asdict(config), "par": par,
+                      "ser": ser, "episodes_per_split": args.episodes, "seed": args.seed,
+                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob)}
+        if len(method) > 8:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
         run_dir = out / "runs" / slug(label)
@@ -122,12 +144,24 @@ def main():
                                                                       for v in PAPER[paper_row][s]]) + " |")
         for s in SPLITS:
             m = metrics.get(s, {})
-            table_csv.append({"method": label, "split": s, **{k: m.get(k) for k in (
+            table_csv.append({"method": label, "protocol": args.protocol, "split": s, **{k: m.get(k) for k in (
                 "n", "NE", "SR", "OSR", "SPL", "collision", "tokens", "decisions")},
+                **{k: v for k, v in m.items() if k.startswith("cause_") and not k.endswith("_ci")},
                 **{f"{k}_lo": (m.get(f"{k}_ci") or [None, None])[0] for k in ("SR", "OSR", "SPL", "NE")},
                 **{f"{k}_hi": (m.get(f"{k}_ci") or [None, None])[1] for k in ("SR", "OSR", "SPL", "NE")}})
     md.append("")
+    causes = sorted({k for _, _, m in rows for s in SPLITS for k in m.get(s, {})
+                     if k.startswith("cause_") and not k.endswith("_ci")})
+    if causes:  # how each row's episodes ended (docs/results.md: the primary cause of each episode)
+        md += ["How episodes ended (% of each split's episodes, ts / uo / um):", "",
+               "| method | " + " | ".join(c[len("cause_"):].replace("_", " ") for c in causes) + " |",
+               "|" + "---|" * (len(causes) + 1)]
+        for label, _, metrics in rows:
+            md.append(f"| {label} | " + " | ".join(" / ".join(
+                f"{metrics.get(s, {}).get(c, float('nan')):.1f}" for s in SPLITS) for c in causes) + " |")
+        md.append("")
     counts = ", ".join(f"{s} {sum(e.split == s for e in eps)}" for s in SPLITS)
+    md.insert(0, f"Protocol: **{args.protocol}** (docs/protocol.md); every row below ran under it.\n")
     md.append(f"Episodes per method: {len(eps)} ({counts}); physics `{args.engine}`, {args.resolution}² depth "
               "views; intervals are bootstrap 95 % (1,000 resamples).")
     md.append("Wall time per method (2 CPU cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
@@ -140,8 +174,9 @@ def main():
     (out / "metrics.json").write_text(json.dumps({label: m for label, _, m in rows}, indent=1))
     (out / "config.json").write_text(json.dumps({"command": "python experiments/table1.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant", "score"), m))
-                    for m in METHODS],
+        "protocol": args.protocol, "protocol_settings": preset,
+        "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant", "goal_mode",
+                              "score"), m)) for m in methods],
         "timings_s": timings}, indent=1))
     print("\n".join(md))
 
