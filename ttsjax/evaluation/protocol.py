@@ -23,12 +23,12 @@ from __future__ import annotations
 PROTOCOLS: dict[str, dict] = {
     "baseline": {
         "config": dict(assistant="L1", detector="baseline", perception="apparent", no_progress_rule="monotone",
-                       stuck=True),
-        "params": {},   # the evaluator's defaults (Evaluator.default_params) are the baseline protocol's
+                       stuck=True, stuck_tiny_diff=False, early_end=True),
+        "params": dict(detect_prob=0.9, false_stop_prob=0.9),   # = settings.STOP_DEFAULTS["baseline"]
     },
     "legacy": {
         "config": dict(assistant="L1_lookahead", detector="oracle", perception="range", no_progress_rule="window",
-                       stuck=False),
+                       stuck=False, stuck_tiny_diff=False, early_end=False),
         "params": dict(detect_prob=0.6, false_stop_prob=0.0),
     },
 }
