@@ -115,7 +115,7 @@ def main():
 
     # Pipeline decisions per second: surrogate VLM, Par 3 Ser 2, paper score, 32^2 views, B episodes.
     config = pipeline.PipelineConfig(p_max=3, s_max=2)
-    vlm = proposers.SurrogateVLM()
+    vlm = proposers.SurrogateVLM(perception="range")
     pos = jnp.asarray(rng.normal(0, 30, (b, 3)) + np.array([0, 0, 20]), jnp.float32)
     cam_pos, cam_mat = jax.vmap(depth_lib.camera_frames)(pos, jnp.zeros(b))
     obs = proposers.Observation(position=pos, yaw=jnp.zeros(b), depth=jnp.asarray(

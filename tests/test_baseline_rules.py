@@ -19,16 +19,17 @@ from flax import struct
 
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation import protocol, settings
 from ttsjax.evaluation import results as R
-from ttsjax.evaluation import settings
 from ttsjax.evaluation.env import STUCK_TINY_DIFF, EpisodeArrays
 from ttsjax.sim import collision, flight
 from ttsjax.sim.detector import DetectorParams
 from ttsjax.sweep.summary import cause_keys
 from ttsjax.world.scene import Geoms
 
+# the legacy rules, each test turning on the baseline rule it checks (the default config has them all on)
 BASE = dict(proposer="straight", p_max=1, s_max=1, engine="rigid", resolution=8, batch_size=1, max_decisions=30,
-            max_distractors=1)
+            max_distractors=1, **protocol.PROTOCOLS["legacy"]["config"])
 TARGET = np.array([10.0, 0.0, 4.0])        # a 1 m box
 DISTRACTOR = np.array([10.0, 50.0, 4.0])   # a look-alike 50 m from the target
 CODE = {t: i for i, t in enumerate(EV.TERMINATIONS)}
@@ -62,7 +63,7 @@ class World:
     """One config's environment and a jitted `_finish_one` on the hand-built episode."""
 
     def __init__(self, **options):
-        ev = EV.Evaluator(EV.EvalConfig(**BASE, **options))
+        ev = EV.Evaluator(EV.EvalConfig(**{**BASE, **options}))
         self.env = ev.env
         self.ep = _episode()
         self.params = ev.default_params().replace(detector=SURE)
@@ -182,7 +183,7 @@ def _views(fill=50.0, res=10):
 
 def test_stuck_rules_on_hand_built_views(stuck_world):
     rules = stuck_world.env.stuck_rules
-    only_stuck = EV.Evaluator(EV.EvalConfig(**BASE, stuck=True)).env.stuck_rules
+    only_stuck = EV.Evaluator(EV.EvalConfig(**{**BASE, "stuck": True})).env.stuck_rules
     a, b = jnp.zeros(3), jnp.asarray([1.0, 0.0, 0.0])             # moved 1 m
     before = _views(20.0)
     after = _views(40.0)
@@ -345,20 +346,30 @@ def test_new_termination_codes_round_trip_through_the_results_table():
     assert (settings.T_STUCK, settings.T_STOPPED_FAR) == (4, 5)
 
 
-def test_the_default_config_reports_the_old_metrics():
-    assert settings.metric_names(settings.EvalConfig()) == M.DEFAULT_METRICS == (
+def test_the_legacy_config_reports_the_old_metrics_and_the_default_the_causes():
+    legacy = settings.EvalConfig(**protocol.PROTOCOLS["legacy"]["config"])
+    assert settings.metric_names(legacy) == M.DEFAULT_METRICS == (
         "SR", "OSR", "NE", "SPL", "NE_target", "SPL_shortest", "collision", "stopped_early", "term_success_stop",
         "term_collision", "term_no_progress", "term_max_steps", "tokens", "decisions")
+    assert (legacy.detector, legacy.no_progress_rule, legacy.stuck, legacy.stuck_tiny_diff, legacy.early_end) == (
+        "oracle", "window", False, False, False) and not legacy.baseline_rules
     c = settings.EvalConfig()
     assert (c.detector, c.no_progress_rule, c.stuck, c.stuck_tiny_diff, c.early_end) == (
-        "oracle", "window", False, False, False) and not c.baseline_rules
+        "baseline", "monotone", True, False, True) and c.baseline_rules
+    assert set(M.BASELINE_RULE_METRICS) <= set(settings.metric_names(c))
+    for name, preset in protocol.PROTOCOLS.items():     # every preset names the same fields, all of EvalConfig's
+        assert set(preset["config"]) == set(protocol.PROTOCOLS["baseline"]["config"]), name
+        settings.EvalConfig(**preset["config"])
+    assert {k: getattr(c, k) for k in protocol.PROTOCOLS["baseline"]["config"]} == \
+        protocol.PROTOCOLS["baseline"]["config"]      # the default config is the baseline protocol
+    assert tuple(protocol.PROTOCOLS["baseline"]["params"].values()) == settings.STOP_DEFAULTS["baseline"]
 
 
 @pytest.mark.parametrize("kwargs, words", [
     (dict(detector="dino"), ["detector", "'oracle'", "'baseline'"]),
     (dict(no_progress_rule="strict"), ["no_progress_rule", "'window'", "'monotone'"]),
     (dict(stuck="yes"), ["stuck", "True or False"]),
-    (dict(stuck_tiny_diff=True), ["stuck_tiny_diff", "stuck=True"]),
+    (dict(stuck=False, stuck_tiny_diff=True), ["stuck_tiny_diff", "stuck=True"]),
 ])
 def test_options_are_validated_with_the_valid_values(kwargs, words):
     with pytest.raises(ValueError) as e:

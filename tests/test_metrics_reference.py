@@ -11,6 +11,7 @@ import pytest
 
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation import protocol
 from ttsjax.evaluation import results as R
 from ttsjax.world import episodes
 
@@ -92,7 +93,8 @@ def mixed_run():
     collisions, no progress, step limits and false stops: a false stop is taken whenever a look-alike is
     seen, targets are recognised half the time, a short window and step limit."""
     cfg = EV.EvalConfig(proposer="surrogate", p_max=2, s_max=1, engine="rigid", resolution=8, batch_size=8,
-                        decision_time=3.0, max_decisions=8, no_progress_window=WINDOW)
+                        decision_time=3.0, max_decisions=8, no_progress_window=WINDOW,
+                        **protocol.PROTOCOLS["legacy"]["config"])   # the rules the replay transcribes
     ev = EV.Evaluator(cfg)
     eps = episodes.load_split("ci_ts") + episodes.load_split("ci_uo")
     eps = [with_lures(e) if i % 4 == 1 else e for i, e in enumerate(eps)]

@@ -28,7 +28,7 @@ def test_the_run_parser_and_the_grid_schema_come_from_one_source():
     assert set(parsed) == flags
     assert set(grid) == {k for k in OPTIONS if OPTIONS[k].role != "sweep"}
     assert set(parsed) - set(grid) == set(S.SWEEP_LEVEL) == {"out", "resume", "overwrite", "quiet"}
-    assert set(grid) - set(parsed) == {"p_max", "s_max", "detect_prob"}
+    assert set(grid) - set(parsed) == {"p_max", "s_max"}
     for key in set(parsed) & set(grid):
         assert parsed[key] == grid[key].default, key
     # the dataclass's own defaults are the same values (a tuple where argparse gets a list)

@@ -210,14 +210,14 @@ GOLDEN = {
 
 @jax.jit
 def _range_answers(keys, obs, info, params):
-    model = SurrogateVLM()
+    model = SurrogateVLM(perception="range")
     prop = jax.vmap(lambda k: model.propose(k, obs, info, params)[0])(keys)
     ref = jax.vmap(lambda k: model.refine(k, obs, info, params, jnp.array([5.0, 0.0, 9.0]), 1)[0])(keys)
     return prop, ref
 
 
-def test_range_mode_is_the_default_and_answers_as_before():
-    assert SurrogateVLM().perception == "range" and EvalConfig().perception == "range"
+def test_range_mode_answers_as_before_and_apparent_is_the_default():
+    assert SurrogateVLM().perception == "apparent" and EvalConfig().perception == "apparent"
     obs, info = _golden_case()
     keys = jax.random.split(jax.random.PRNGKey(42), 6)
     for name, params in (("default", SurrogateParams()),
@@ -256,10 +256,18 @@ def test_episode_arrays_fill_the_perception_fields():
     np.testing.assert_array_equal(np.asarray(a.distractor_size)[2:], 0.0)
     assert bool(a.target_unseen)
     assert not bool(_arrays(load_split("ci_ts")[0]).target_unseen)
-    centre = np.asarray(a.target)
-    np.testing.assert_allclose(np.asarray(a.target_points), np.repeat(centre[None], S, 0))
-    np.testing.assert_array_equal(np.asarray(a.target_points_valid), np.arange(S) == 0)
-    np.testing.assert_array_equal(np.asarray(a.distractor_points_valid)[:2], np.tile(np.arange(S) == 0, (2, 1)))
-    assert not np.asarray(a.distractor_points_valid)[2:].any()
-    np.testing.assert_allclose(np.asarray(a.distractor_points)[:2, 0], np.asarray(a.distractors)[:2])
-    np.testing.assert_allclose(np.asarray(a.distractor_similarity), 0.5)
+    # sample points: one per part (a ball has 1, the parasol 4), each inside its object's bounding box
+    from ttsjax.world import objects as O
+    n_parts = lambda t: len(O.SHAPES[O.get_type(t).shape])  # noqa: E731
+    assert int(np.asarray(a.target_points_valid).sum()) == n_parts("pink_ball") == 1
+    np.testing.assert_allclose(np.asarray(a.target_points)[0], np.asarray(a.target), atol=1e-5)  # the ball's centre
+    valid = np.asarray(a.distractor_points_valid)
+    assert [int(valid[i].sum()) for i in range(2)] == [n_parts("pink_parasol"), n_parts("purple_ball")] == [4, 1]
+    assert not valid[2:].any()
+    for i, d in enumerate(ep.distractors):
+        pts = np.asarray(a.distractor_points)[i][valid[i]]
+        g = d.geoms("distractor")
+        assert (np.abs(pts[:, :2] - np.asarray(d.pos)[:2]) <= np.asarray(a.distractor_size)[i, 0] / 2 + 1e-5).all()
+        assert (pts[:, 2] >= -1e-6).all() and (pts[:, 2] <= g.pos[:, 2].max() + 1e-5).all()
+    # similarity to the pink ball: the parasol shares the colour only (0.3), the purple ball the shape (0.7)
+    np.testing.assert_allclose(np.asarray(a.distractor_similarity)[:2], [0.3, 0.7], atol=1e-6)

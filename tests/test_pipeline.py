@@ -26,7 +26,7 @@ def make_info(target=(30.0, 0.0, 10.0), distractors=((30.0, 8.0, 10.0),)):
 
 
 CONFIG = pipeline.PipelineConfig(p_max=4, s_max=3)
-SURROGATE = SurrogateVLM()
+SURROGATE = SurrogateVLM(perception="range")   # the pipeline, not perception, is under test
 
 
 @jax.jit
@@ -84,8 +84,8 @@ def test_downward_bias_and_the_safety_notice():
         cands, _ = jax.vmap(lambda k: vlm.propose(k, obs, info, params))(keys)
         return float(obs.position[2] - jnp.mean(cands[:, 2]))
 
-    np.testing.assert_allclose(mean_drop(SurrogateVLM(safety_notice=False)), 2.0, rtol=0.1)
-    np.testing.assert_allclose(mean_drop(SurrogateVLM(safety_notice=True)), 0.5, rtol=0.1)
+    np.testing.assert_allclose(mean_drop(SurrogateVLM(safety_notice=False, perception="range")), 2.0, rtol=0.1)
+    np.testing.assert_allclose(mean_drop(SurrogateVLM(safety_notice=True, perception="range")), 0.5, rtol=0.1)
 
 
 def test_confusion_probability_with_a_visible_lookalike():

@@ -18,6 +18,7 @@ import pytest
 
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation import protocol
 from ttsjax.evaluation import results as R
 from ttsjax.evaluation.env import EpisodeArrays, LoopState
 from ttsjax.sim import collision, flight
@@ -25,8 +26,9 @@ from ttsjax.world import episodes
 from ttsjax.world.scene import Geoms
 
 WINDOW, MAX_DECISIONS = 3, 5
+LEGACY = protocol.PROTOCOLS["legacy"]["config"]   # the rules these hand-built cases test (docs/protocol.md)
 CONFIG = EV.EvalConfig(proposer="straight", p_max=1, s_max=1, engine="rigid", resolution=8, batch_size=1,
-                       no_progress_window=WINDOW, max_decisions=MAX_DECISIONS, max_distractors=1)
+                       no_progress_window=WINDOW, max_decisions=MAX_DECISIONS, max_distractors=1, **LEGACY)
 TARGET = np.array([10.0, 0.0, 4.0])        # a 1 m box; seen from (0, 0, 5) facing +x (see test_detector_assistant)
 DISTRACTOR = np.array([10.0, 50.0, 4.0])   # a look-alike 50 m away from the target
 FAR = np.array([-100.0, 0.0, 5.0])         # nothing in view (facing away from both)
@@ -237,7 +239,7 @@ def test_flying_away_from_the_target_ends_no_progress_after_the_window():
     """`straight` with a negative step flies directly away from the target: the distance grows every decision,
     so the episode ends "no_progress" at decision `no_progress_window`, well before the step limit."""
     cfg = EV.EvalConfig(proposer="straight", p_max=1, s_max=1, engine="rigid", resolution=8, batch_size=2,
-                        decision_time=2.0, max_decisions=12, no_progress_window=WINDOW)
+                        decision_time=2.0, max_decisions=12, no_progress_window=WINDOW, **LEGACY)
     ev = EV.Evaluator(cfg)
     params = ev.default_params()
     params = params.replace(proposer=params.proposer.replace(step_max=jnp.float32(-4.0)))

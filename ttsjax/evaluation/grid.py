@@ -37,7 +37,10 @@ from ttsjax.world.episodes import Episode
 
 @struct.dataclass
 class _Position:
+    """What `Environment.act` reads of an observation here: the position and the hint (the L2 deque)."""
+
     position: jax.Array
+    hint: jax.Array
 
 
 @struct.dataclass
@@ -139,11 +142,11 @@ class ScoreGrid:
             return jnp.argmax(total, axis=-1).astype(jnp.int32)
 
         choice = jax.vmap(choose, out_axes=1)(weights, alpha)
-        return state, keys[:, 2], obs.position, final, choice, dec.tokens
+        return state, keys[:, 2], _Position(obs.position, obs.hint), final, choice, dec.tokens
 
     def _act_batch(self, pool, ep_idx, state, keys, position, waypoint, tokens, base: EvalParams):
         eps = jax.tree.map(lambda x: x[ep_idx], pool)
-        return self.ev.env.act(keys, eps, state, _Position(position), _Choice(waypoint, tokens),
+        return self.ev.env.act(keys, eps, state, position, _Choice(waypoint, tokens),
                        self._per_slot(base, ep_idx.shape[0]))
 
     def run(self, episodes: Sequence[Episode], base: EvalParams, weights, alpha, seed: int = 0,
@@ -205,7 +208,8 @@ class ScoreGrid:
                         flight_meta.append((int(ep_idx[row]), node, mine[picks == j]))
                 rows, cands = np.array(rows), np.array(cands)
                 kid = {"state": jax.tree.map(lambda a, r=rows: a[r], new_state), "key": keys[rows],
-                       "position": pos[rows], "waypoint": final[rows, cands], "tokens": tokens[rows]}
+                       "position": jax.tree.map(lambda a, r=rows: a[r], pos), "waypoint": final[rows, cands],
+                       "tokens": tokens[rows]}
                 if flights is None:
                     flights = _Arena(jax.tree.map(lambda a: a[0], kid))
                 pending += flights.add(kid).tolist()

@@ -245,7 +245,7 @@ class SurrogateVLM:
     """
 
     safety_notice: bool = True
-    perception: str = "range"
+    perception: str = "apparent"
     name: str = "surrogate"
     jax_native: bool = True
 

@@ -21,12 +21,15 @@ def cause_keys(metrics: dict) -> list[str]:
     """The failure-cause metrics (`cause_*`, in their order) that any configuration's metrics report: a run
     with a baseline rule on reports them (`ttsjax.evaluation.settings.metric_names`); summary.csv then has a
     column per split for each."""
-    keys: list[str] = []
+    from ttsjax.evaluation.metrics import CAUSES
+
+    found = set()
     for m_all in metrics.values():
         for m in (m_all or {}).values():
             if isinstance(m, dict):
-                keys += [k for k in m if k.startswith("cause_") and not k.endswith(("_ci", "_n")) and k not in keys]
-    return keys
+                found |= {k for k in m if k.startswith("cause_") and not k.endswith(("_ci", "_n"))}
+    order = [f"cause_{c}" for c in CAUSES]      # one order, whether the metrics were just computed or read back
+    return [k for k in order if k in found] + sorted(found - set(order))
 
 
 def summary_rows(sweep: Sweep, metrics: dict) -> tuple[list[str], list[dict]]:
