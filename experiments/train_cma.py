@@ -1,5 +1,8 @@
 """Build the demonstrations (train split only, cached .npz), train the CMA policy, save the checkpoint to
-scenes/models/cma/ and the loss curve / config to results/cma/.
+scenes/models/cma/ and the loss curve / config / label check to results/cma/.
+
+The label check (`train.label_check`, results/cma/label_check.json): on the validation poses, how well a lookup
+table hint -> mean label predicts the label, against a constant and the trained network (see docs/learned.md).
 
     python experiments/train_cma.py                 # the committed checkpoint's settings
     python experiments/train_cma.py --steps 200 --n-episodes 100 --out /tmp/cma --results /tmp/cma_res  # smoke
@@ -27,6 +30,8 @@ def main(argv=None):
     ap.add_argument("--n-on", type=int, default=10)
     ap.add_argument("--n-off", type=int, default=10)
     ap.add_argument("--eval-every", type=int, default=100)
+    ap.add_argument("--hint-level", default="L1",
+                    help="assistant level of the hint input (default L1, the baseline's rule; L1_lookahead: legacy)")
     ap.add_argument("--out", default=str(ROOT / "scenes" / "models" / "cma"), help="checkpoint folder")
     ap.add_argument("--results", default=str(ROOT / "results" / "cma"), help="loss curve / config folder")
     ap.add_argument("--fit-score-only", action="store_true",
@@ -39,7 +44,7 @@ def main(argv=None):
     from ttsjax.world import text
 
     log = lambda m: print(m, flush=True)  # noqa: E731
-    dcfg = demos.DemoConfig(seed=a.seed, n_episodes=a.n_episodes, n_on=a.n_on, n_off=a.n_off)
+    dcfg = demos.DemoConfig(seed=a.seed, n_episodes=a.n_episodes, n_on=a.n_on, n_off=a.n_off, hint_level=a.hint_level)
     t0 = time.perf_counter()
     data = demos.load_or_build(dcfg, log=log)
     demo_s = time.perf_counter() - t0
@@ -62,6 +67,9 @@ def main(argv=None):
     train.save_checkpoint(a.out, mcfg, params, {"training": summary})
     res = Path(a.results)
     res.mkdir(parents=True, exist_ok=True)
+    check = train.label_check(data, cfg=mcfg, params=params)
+    log(f"label check: {json.dumps(check)}")
+    (res / "label_check.json").write_text(json.dumps(check, indent=2) + "\n")
     (res / "loss.json").write_text(json.dumps({k: hist[k] for k in ("step", "train_loss", "val", "wall_s")},
                                               indent=1) + "\n")
     (res / "config.json").write_text(json.dumps({"model": mcfg.to_dict(), "n_params": cma.count_params(params),

@@ -10,9 +10,23 @@ Per episode (deterministic from (seed, episode index)):
     (or below `min_altitude`) falls back to its on-path point.
   Yaw = heading of the path at that arc length (a vertical segment takes the next horizontal heading), plus
   noise: with probability `p_uniform_yaw` uniform on the circle, else N(0, `yaw_sigma`).
+Decision history of each pose (what the baseline's hint reads besides the pose: `assistant.gt_hint_index`):
+  * the start pose: `n_decisions` 0, `prev_position` = the start (the evaluator's first decision: the
+    baseline's L1 hint is then always "take off", fewer than 6 logged frames);
+  * an on/off-path pose at arc length s: `n_decisions` 1 (any count >= 1 reads the same) and `prev_position`
+    = where the UAV was one decision earlier: the reference point at arc length max(0, s - d),
+    d ~ U(`prev_step_min`, `prev_step_max`) m (5-10 m: a decision's step; the CMA greedy step is ~8 m),
+    plus u times the pose's own offset from its path point (u ~ U(0, 1): the UAV drifted off the path during
+    the last decision, or was already that far off), plus horizontal N(0, `prev_noise`) m per axis. A pose
+    that falls back to its path point (clearance) takes the previous position built for that path point.
+  These draws use their own random stream ([seed, index, 1]), so the poses are those of the legacy demos.
 Observation at each pose: the five depth views (JAX caster, `resolution`^2, batched over poses and chunked over
-episodes), the legacy L1 hint (`assistant.stage_hint("L1_lookahead", ...)`), the world bearing of the
-instruction (as the evaluator computes it) and the instruction token ids (`ttsjax.world.text.encode`).
+episodes), the hint of assistant level `hint_level` (default "L1", the baseline's own rule), computed exactly
+as the evaluator computes it (`ttsjax.evaluation.env`: `assistant.stage_hint(level, position, yaw,
+n_decisions, reference, valid, depth, prev_position=...)` on `assistant.level_reference(level, path)`, padded
+with its last point, and the pose's own depth views), the world bearing of the instruction (as the evaluator
+computes it) and the instruction token ids (`ttsjax.world.text.encode`). `hint_lookahead` also stores the
+legacy look-ahead hint ("L1_lookahead") at the same pose, for the label check only (not a network input).
 Label: the expert waypoint = the reference-path point `lookahead` (8) m of arc length beyond the path point
 nearest to the pose (clipped at the path's end), relative to the pose, in the BODY frame:
 x forward, y LEFT, z up (`ttsjax.sim.frames.world_to_body`).
@@ -122,17 +136,23 @@ class DemoConfig:
     min_altitude: float = 2.0
     resolution: int = 16
     chunk_episodes: int = 50
+    hint_level: str = "L1"              # assistant level of the hint input (`ttsjax.sim.assistant.LEVELS`)
+    prev_step_min: float = 5.0          # m: the previous decision's position lies U(min, max) back along the path
+    prev_step_max: float = 10.0
+    prev_noise: float = 1.0             # m: horizontal N(0, .) per axis on the previous position
 
     def key(self) -> str:
         blob = json.dumps(dataclasses.asdict(self), sort_keys=True) + "|" + "|".join(text.vocabulary())
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
-FIELDS = ("depth", "position", "yaw", "hint", "bearing", "instruction", "label", "episode", "kind", "is_val")
+FIELDS = ("depth", "position", "yaw", "hint", "bearing", "instruction", "label", "episode", "kind", "is_val",
+          "prev_position", "n_decisions", "hint_lookahead")
 
 
 def _episode_poses(ep, index: int, cfg: DemoConfig):
-    """Host part for one episode: candidate poses (on-path fallback beside each) and their kinds."""
+    """Host part for one episode: candidate poses (on-path fallback beside each), yaws, kinds and the arc
+    length of each pose's path point (0 for the start)."""
     rng = np.random.default_rng([cfg.seed, index])
     path = np.asarray(ep.reference_path, float)
     length = arc_lengths(path)[-1]
@@ -144,6 +164,7 @@ def _episode_poses(ep, index: int, cfg: DemoConfig):
     pos[0] = base[0] = ep.start_pos
     yaw[0] = ep.start_yaw
     s_all = rng.uniform(0.0, length, cfg.n_on + cfg.n_off)
+    arc = np.concatenate([[0.0], s_all])
     for j, s in enumerate(s_all):
         k = 1 + j
         p = point_at(path, s)
@@ -160,22 +181,54 @@ def _episode_poses(ep, index: int, cfg: DemoConfig):
         pos[k] = p
         noise = rng.uniform(-math.pi, math.pi) if rng.uniform() < cfg.p_uniform_yaw else rng.normal(0, cfg.yaw_sigma)
         yaw[k] = math.atan2(math.sin(h + noise), math.cos(h + noise))
-    return pos, base, yaw, kind
+    return pos, base, yaw, kind, arc
+
+
+def _previous_positions(ep, index: int, cfg: DemoConfig, pos, base, kind, arc):
+    """(prev, prev_base, n_decisions) for the poses of `_episode_poses`: the position one decision earlier for
+    the pose and for its on-path fallback, and the decision count (see the module docstring)."""
+    rng = np.random.default_rng([cfg.seed, index, 1])
+    path = np.asarray(ep.reference_path, float)
+    n = len(pos)
+    prev, prev_base = pos.copy(), base.copy()
+    n_dec = (kind != 0).astype(np.int32)
+    for k in range(n):
+        if kind[k] == 0:
+            continue
+        d = rng.uniform(cfg.prev_step_min, cfg.prev_step_max)
+        u = rng.uniform()
+        noise = np.array([*rng.normal(0.0, cfg.prev_noise, 2), 0.0])
+        back = point_at(path, max(0.0, arc[k] - d)) + noise
+        prev_base[k] = back
+        prev[k] = back + u * (pos[k] - base[k])
+    return prev, prev_base, n_dec
 
 
 @functools.lru_cache(maxsize=4)
-def _make_chunk_fn(resolution: int, clearance: float):
+def _make_chunk_fn(resolution: int, clearance: float, hint_level: str):
     depth_fn = depth_lib.make_depth_fn("jax", resolution)
+    history = assistant.initial_help_history()
 
-    def one(geoms, pos, base, yaw, path, valid):
+    def one(geoms, pos, base, yaw, prev, prev_base, n_dec, path, valid, path_la, valid_la):
         clear = jax.vmap(lambda p: collision.min_clearance(geoms, p, 0.0))(pos)
         ok = clear >= clearance
         pos = jnp.where(ok[:, None], pos, base)
+        prev = jnp.where(ok[:, None], prev, prev_base)
         dep = jax.vmap(lambda p, y: depth_fn(geoms, p, y))(pos, yaw)
-        hint = jax.vmap(lambda p, y: assistant.stage_hint("L1_lookahead", p, y, 0, path, valid, None))(pos, yaw)
-        return pos, dep, hint
+        # as `Environment._observation_one` computes it (the L2 level: an empty help deque, no detection)
+        hint = jax.vmap(lambda p, y, q, n, d: assistant.stage_hint(
+            hint_level, p, y, n, path, valid, d, prev_position=q, help_history=history))(pos, yaw, prev, n_dec, dep)
+        hint_la = jax.vmap(lambda p, y, n: assistant.stage_hint("L1_lookahead", p, y, n, path_la, valid_la, None))(
+            pos, yaw, n_dec)
+        return pos, prev, dep, hint, hint_la
 
-    return jax.jit(lambda g, p, b, y, path, v: jax.lax.map(lambda x: one(*x), (g, p, b, y, path, v)))
+    return jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
+
+
+def _padded(paths, p_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """(E, p_max, 3) float32 paths padded with their last point (as `env.episode_arrays` pads), (E, p_max) valid."""
+    out = np.stack([np.concatenate([p, np.repeat(p[-1:], p_max - len(p), 0)]) for p in paths]).astype(np.float32)
+    return out, np.stack([np.arange(p_max) < len(p) for p in paths])
 
 
 def build_demos(cfg: DemoConfig = DemoConfig(), split: str = TRAIN_SPLIT, log=print) -> dict:
@@ -191,35 +244,40 @@ def build_demos(cfg: DemoConfig = DemoConfig(), split: str = TRAIN_SPLIT, log=pr
     is_val_ep = np.zeros(n_ep, bool)
     is_val_ep[perm[:n_val]] = True
 
+    if cfg.hint_level not in assistant.LEVELS:
+        raise ValueError(f"unknown hint level {cfg.hint_level!r}; valid: {assistant.LEVELS}")
     g_max = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in eps)
     pad = -(-g_max // 64) * 64
-    p_max = max(len(e.reference_path) for e in eps)
-    fn = _make_chunk_fn(cfg.resolution, cfg.clearance)
+    refs = [assistant.level_reference(cfg.hint_level, e.reference_path) for e in eps]   # what the hint reads
+    refs_la = [assistant.level_reference("L1_lookahead", e.reference_path) for e in eps]
+    p_max = max(len(r) for r in refs)
+    p_max_la = max(len(r) for r in refs_la)
+    fn = _make_chunk_fn(cfg.resolution, cfg.clearance, cfg.hint_level)
     out = {k: [] for k in FIELDS}
     t0 = time.perf_counter()
     for c0 in range(0, n_ep, cfg.chunk_episodes):
         chunk = list(range(c0, min(n_ep, c0 + cfg.chunk_episodes)))
         # pad the chunk to a static size so one compile serves all chunks
         idx = chunk + [chunk[-1]] * (cfg.chunk_episodes - len(chunk))
-        geoms, P, B, Y, paths, valid = [], [], [], [], [], []
+        geoms, P, B, Y, Q, QB, N = [], [], [], [], [], [], []
         for i in idx:
             ep = eps[i]
             g = Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms])
             geoms.append(collision.to_device_geoms(g, pad))
-            pos, base, yaw, kind = _episode_poses(ep, i, cfg)
-            P.append(pos), B.append(base), Y.append(yaw)
-            path = np.asarray(ep.reference_path, np.float32)
-            paths.append(np.concatenate([path, np.repeat(path[-1:], p_max - len(path), 0)]))
-            valid.append(np.arange(p_max) < len(path))
+            pos, base, yaw, kind, arc = _episode_poses(ep, i, cfg)
+            prev, prev_base, n_dec = _previous_positions(ep, i, cfg, pos, base, kind, arc)
+            P.append(pos), B.append(base), Y.append(yaw), Q.append(prev), QB.append(prev_base), N.append(n_dec)
+        paths, valid = _padded([refs[i] for i in idx], p_max)
+        paths_la, valid_la = _padded([refs_la[i] for i in idx], p_max_la)
         G = jax.tree.map(lambda *a: jnp.stack(a), *geoms)
-        pos, dep, hint = jax.device_get(fn(G, jnp.asarray(np.stack(P), jnp.float32),
-                                           jnp.asarray(np.stack(B), jnp.float32),
-                                           jnp.asarray(np.stack(Y), jnp.float32), jnp.asarray(np.stack(paths)),
-                                           jnp.asarray(np.stack(valid))))
+        f32 = lambda a: jnp.asarray(np.stack(a), jnp.float32)  # noqa: E731
+        pos, prev, dep, hint, hint_la = jax.device_get(fn(
+            G, f32(P), f32(B), f32(Y), f32(Q), f32(QB), jnp.asarray(np.stack(N)), jnp.asarray(paths),
+            jnp.asarray(valid), jnp.asarray(paths_la), jnp.asarray(valid_la)))
         for r, i in enumerate(chunk):
             ep = eps[i]
             path = np.asarray(ep.reference_path, float)
-            _, _, yaw, kind = _episode_poses(ep, i, cfg)
+            _, _, yaw, kind, _ = _episode_poses(ep, i, cfg)
             labels = []
             for p, y in zip(pos[r], yaw):
                 wp = expert_waypoint(path, np.asarray(p, float), cfg.lookahead)
@@ -229,6 +287,9 @@ def build_demos(cfg: DemoConfig = DemoConfig(), split: str = TRAIN_SPLIT, log=pr
             out["position"].append(pos[r].astype(np.float32))
             out["yaw"].append(yaw.astype(np.float32))
             out["hint"].append(hint[r].astype(np.int8))
+            out["hint_lookahead"].append(hint_la[r].astype(np.int8))
+            out["prev_position"].append(prev[r].astype(np.float32))
+            out["n_decisions"].append((kind != 0).astype(np.int32))
             out["bearing"].append(np.repeat(instruction_bearing_world(ep)[None], n, 0))
             out["instruction"].append(np.repeat(text.encode(ep.instruction)[None].astype(np.int16), n, 0))
             out["label"].append(np.asarray(labels, np.float32))

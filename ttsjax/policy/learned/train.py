@@ -287,3 +287,70 @@ def fit_score_weights(data: dict, cfg: cma.CMAConfig, params, *, safety: str = "
     if log:
         log(f"score fit ({safety}): {json.dumps(res)}")
     return res
+
+
+# ------------------------------------------------------------------------------------------ label vs hint
+
+def _horizontal_angle_deg(a, b):
+    """Horizontal angle (deg, [0, 180]) between the xy parts of a and b (N, 3); NaN where either is ~0."""
+    na, nb = np.linalg.norm(a[:, :2], axis=-1), np.linalg.norm(b[:, :2], axis=-1)
+    cos = np.sum(a[:, :2] * b[:, :2], -1) / np.maximum(na * nb, 1e-12)
+    ang = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return np.where((na > 1e-6) & (nb > 1e-6), ang, np.nan)
+
+
+def label_check(data: dict, hint_fields=("hint", "hint_lookahead"), cfg: cma.CMAConfig | None = None, params=None,
+                batch: int = 512) -> dict:
+    """How much of the label (body-frame expert waypoint, m) the hint alone gives away, on the validation poses.
+
+    Predictors fitted on the training poses only and scored on all validation poses:
+      * "constant": the mean training label (no input at all);
+      * "lookup[<field>]": a lookup table hint -> mean training label of that hint (an unseen hint gets the
+        constant), one per field of `hint_fields` ("hint": the input the network is trained on,
+        "hint_lookahead": the legacy look-ahead hint at the same poses, for contrast);
+      * "network" (when `params` is given): the CMA policy's greedy proposal (mode 0), all inputs.
+    Each reports the mean Euclidean error (m), the mean horizontal-direction error (deg, poses whose label has
+    a horizontal part) and, for the lookups, the fraction of the constant's squared error the table explains
+    (R^2 = 1 - SSE_lookup / SSE_constant, over the 3 components)."""
+    is_val = data["is_val"].astype(bool)
+    label = data["label"].astype(np.float64)
+    tr, va = label[~is_val], label[is_val]
+    if len(va) == 0:
+        raise ValueError("label_check needs validation poses")
+
+    def score(pred):
+        err = np.linalg.norm(pred - va, axis=-1)
+        return {"err_m": float(err.mean()), "dir_err_deg": float(np.nanmean(_horizontal_angle_deg(pred, va)))}
+
+    const = tr.mean(0)
+    sse_const = float(np.sum((va - const) ** 2))
+    out = {"n_train": int(len(tr)), "n_val": int(len(va)),
+           "mean_label_norm_m": float(np.linalg.norm(va, axis=-1).mean()),
+           "constant": score(np.broadcast_to(const, va.shape))}
+    for field in hint_fields:
+        h = data[field].astype(np.int64)
+        table = {int(k): tr[h[~is_val] == k].mean(0) for k in np.unique(h[~is_val])}
+        pred = np.stack([table.get(int(k), const) for k in h[is_val]])
+        res = score(pred)
+        res["r2"] = 1.0 - float(np.sum((va - pred) ** 2)) / sse_const
+        res["counts_val"] = {assistant_hint_name(k): int(np.sum(h[is_val] == k)) for k in np.unique(h[is_val])}
+        out[f"lookup[{field}]"] = res
+    if params is not None:
+        inputs = model_inputs(data)
+        idx = np.flatnonzero(is_val)
+        preds = []
+        for i in range(0, len(idx), batch):
+            b = {k: jnp.asarray(v[idx[i:i + batch]]) for k, v in inputs.items()}
+            n = len(idx[i:i + batch])
+            mix = _forward(cfg, params, b, jnp.zeros((n, 3)), jnp.zeros(n, jnp.int32))
+            preds.append(np.asarray(cma.greedy(*mix), np.float64))
+        pred = np.concatenate(preds)
+        res = score(pred)
+        res["r2"] = 1.0 - float(np.sum((va - pred) ** 2)) / sse_const
+        out["network"] = res
+    return out
+
+
+def assistant_hint_name(k) -> str:
+    from ttsjax.sim.assistant import HINTS
+    return HINTS[int(k)]
