@@ -47,10 +47,38 @@ def test_frames_and_expert_label_by_hand():
     assert demos.path_heading(np.array([[0.0, 0, 5], [0, 0, 14], [0, 9, 14]]), 1.0, 0.0) == pytest.approx(math.pi / 2)
 
 
+def _label_by_walk(path, point, ahead=8.0):
+    """Independent transcription of the label rule: project `point` onto each segment, take the nearest
+    projection (the first on ties), then walk `ahead` metres of arc length further (stop at the last point)."""
+    path = [np.asarray(q, float) for q in path]
+    best_d, best_s, run = math.inf, 0.0, 0.0
+    for a, b in zip(path[:-1], path[1:]):
+        ln = float(np.linalg.norm(b - a))
+        t = 0.0 if ln == 0 else min(1.0, max(0.0, float(np.dot(point - a, b - a)) / ln ** 2))
+        d = float(np.linalg.norm(a + t * (b - a) - point))
+        if d < best_d:
+            best_d, best_s = d, run + t * ln
+        run += ln
+    goal, run = best_s + ahead, 0.0
+    for a, b in zip(path[:-1], path[1:]):
+        ln = float(np.linalg.norm(b - a))
+        if ln > 0 and run + ln >= goal:
+            return a + (goal - run) / ln * (b - a)
+        run += ln
+    return path[-1]
+
+
+def _down_clearance(depth16):
+    """The down view's (index 4) minimum depth over the central half of each axis (rows/cols 4..11 of 16),
+    NaN -> 0 m, clipped to [0, 100] m: the baseline's central-RoI minimum, in plain NumPy."""
+    d = np.nan_to_num(np.asarray(depth16, np.float64)[4, 4:12, 4:12], nan=0.0)
+    return float(np.clip(d, 0.0, 100.0).min())
+
+
 def test_demos_shapes_and_labels(data):
     n = 4 * 7
     assert data["depth"].shape == (n, 5, 16, 16) and data["instruction"].shape == (n, 64)
-    for k in ("position", "bearing", "label"):
+    for k in ("position", "bearing", "label", "prev_position"):
         assert data[k].shape == (n, 3)
     assert np.isfinite(data["depth"].astype(np.float32)).all() and (data["depth"] > 0).all()
     assert list(data["kind"][:7]) == [0, 1, 1, 1, 2, 2, 2]
@@ -59,14 +87,64 @@ def test_demos_shapes_and_labels(data):
     eps = episodes.load_split("train")
     for i in range(n):
         ep = eps[data["episode"][i]]
-        wp = demos.expert_waypoint(np.asarray(ep.reference_path, float), data["position"][i].astype(float))
-        want = frames.world_to_body(wp - data["position"][i], data["yaw"][i], xp=np)
-        np.testing.assert_allclose(data["label"][i], want, atol=1e-3)
+        pos = data["position"][i].astype(float)
+        wp = _label_by_walk(ep.reference_path, pos)
+        c, s = math.cos(data["yaw"][i]), math.sin(data["yaw"][i])
+        v = wp - pos
+        np.testing.assert_allclose(data["label"][i], [c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]], atol=1e-3)
     np.testing.assert_allclose(data["position"][0], eps[0].start_pos, atol=1e-5)
     np.testing.assert_array_equal(data["instruction"][0], text.encode(eps[0].instruction))
     # deterministic from the seed
     again = demos.build_demos(demos.DemoConfig(n_episodes=1, n_on=3, n_off=3, chunk_episodes=4), log=None)
     np.testing.assert_array_equal(again["label"], data["label"][:7])
+    np.testing.assert_array_equal(again["hint"], data["hint"][:7])
+
+
+def test_demo_hints_are_the_baselines_l1(data):
+    """Each demo hint (level "L1", computed in JAX as the evaluator does) equals the host NumPy rule
+    `assistant.gt_hint` on the frames [prev x5, pose] (6 frames: frame -6 is the previous position), the dense
+    reference and the down view's central minimum depth taken from the stored depth; decision 0 -> take off."""
+    from ttsjax.sim import assistant
+    from ttsjax.world import episodes
+    eps = episodes.load_split("train")
+    kind, n_dec = data["kind"], data["n_decisions"]
+    np.testing.assert_array_equal(n_dec, (kind != 0).astype(int))
+    start = kind == 0
+    np.testing.assert_array_equal(data["prev_position"][start], data["position"][start])
+    assert (data["hint"][start] == assistant.HINT_TAKEOFF).all()
+    step = np.linalg.norm(data["position"][~start] - data["prev_position"][~start], axis=-1)
+    assert 3.0 < step.mean() < 15.0, step                  # about one decision's step back
+    checked = 0
+    for i in np.flatnonzero(~start):
+        ep = eps[data["episode"][i]]
+        clearance = _down_clearance(data["depth"][i])
+        if abs(clearance - assistant.GT_DOWN_CLEARANCE) < 0.02:   # float16 storage could flip the 7 m test
+            continue
+        frames_ = np.stack([data["prev_position"][i]] * 5 + [data["position"][i]]).astype(float)
+        want = assistant.gt_hint(frames_, assistant.densify(ep.reference_path), clearance)
+        assert assistant.HINTS[data["hint"][i]] == want, (i, want)
+        checked += 1
+    assert checked >= 20
+    assert len(set(data["hint"][~start].tolist())) >= 3     # not a vacuous check: several hints occur
+    assert not np.array_equal(data["hint"], data["hint_lookahead"])   # the legacy hint is a different rule
+
+
+def test_label_check_by_hand():
+    # train: hint 3 -> labels (1,0,0), (3,0,0) (mean (2,0,0)); hint 5 -> (0,2,0), (0,4,0) (mean (0,3,0))
+    # val: hint 3 with label (2,1,0) (lookup error 1), hint 5 with (0,3,2) (error 2); constant = (1, 1.5, 0)
+    label = np.array([[1, 0, 0], [3, 0, 0], [0, 2, 0], [0, 4, 0], [2, 1, 0], [0, 3, 2]], np.float32)
+    hint = np.array([3, 3, 5, 5, 3, 5])
+    d = {"label": label, "hint": hint, "hint_lookahead": np.array([1, 1, 1, 1, 1, 1]),
+         "is_val": np.array([0, 0, 0, 0, 1, 1], bool)}
+    r = train.label_check(d)
+    assert r["lookup[hint]"]["err_m"] == pytest.approx(1.5)
+    assert r["lookup[hint]"]["dir_err_deg"] == pytest.approx(math.degrees(math.atan(0.5)) / 2)
+    sse_const = (1 + 0.25) + (1 + 2.25 + 4)
+    assert r["lookup[hint]"]["r2"] == pytest.approx(1 - 5 / sse_const)
+    assert r["constant"]["err_m"] == pytest.approx((math.sqrt(1.25) + math.sqrt(7.25)) / 2)
+    # one hint value everywhere: the lookup is the constant
+    assert r["lookup[hint_lookahead]"]["err_m"] == pytest.approx(r["constant"]["err_m"])
+    assert r["lookup[hint_lookahead]"]["r2"] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_demos_refuse_eval_splits():
