@@ -20,6 +20,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def write_label_check(train, data, mcfg, params, res: Path, log) -> None:
+    """results/cma/label_check.json: `train.label_check` in the body frame and in the last move's frame."""
+    check = {f: train.label_check(data, cfg=mcfg, params=params, frame=f) for f in ("body", "move")}
+    log(f"label check: {json.dumps(check)}")
+    (res / "label_check.json").write_text(json.dumps(check, indent=2) + "\n")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seed", type=int, default=0)
@@ -36,6 +43,10 @@ def main(argv=None):
     ap.add_argument("--results", default=str(ROOT / "results" / "cma"), help="loss curve / config folder")
     ap.add_argument("--fit-score-only", action="store_true",
                     help="skip training: load the checkpoint and fit the score weights (results/cma/score_fit.json)")
+    ap.add_argument("--prev-mode", default="heading", choices=("heading", "path"),
+                    help="where the demos' previous decision was (demos.DemoConfig.prev_mode; default heading)")
+    ap.add_argument("--label-check-only", action="store_true",
+                    help="skip training: load the checkpoint and write results/cma/label_check.json")
     a = ap.parse_args(argv)
 
     import jax
@@ -44,12 +55,18 @@ def main(argv=None):
     from ttsjax.world import text
 
     log = lambda m: print(m, flush=True)  # noqa: E731
-    dcfg = demos.DemoConfig(seed=a.seed, n_episodes=a.n_episodes, n_on=a.n_on, n_off=a.n_off, hint_level=a.hint_level)
+    dcfg = demos.DemoConfig(seed=a.seed, n_episodes=a.n_episodes, n_on=a.n_on, n_off=a.n_off, hint_level=a.hint_level,
+                            prev_mode=a.prev_mode)
     t0 = time.perf_counter()
     data = demos.load_or_build(dcfg, log=log)
     demo_s = time.perf_counter() - t0
     build_s = float(data.get("build_seconds", demo_s))
     mcfg = cma.CMAConfig(vocab_size=len(text.vocabulary()), resolution=dcfg.resolution)
+    if a.label_check_only:
+        mcfg, params = train.load_checkpoint(a.out)
+        Path(a.results).mkdir(parents=True, exist_ok=True)
+        write_label_check(train, data, mcfg, params, Path(a.results), log)
+        return 0
     if a.fit_score_only:
         mcfg, params = train.load_checkpoint(a.out)
         fits = {s: train.fit_score_weights(data, mcfg, params, safety=s, seed=a.seed, log=log)
@@ -67,9 +84,7 @@ def main(argv=None):
     train.save_checkpoint(a.out, mcfg, params, {"training": summary})
     res = Path(a.results)
     res.mkdir(parents=True, exist_ok=True)
-    check = train.label_check(data, cfg=mcfg, params=params)
-    log(f"label check: {json.dumps(check)}")
-    (res / "label_check.json").write_text(json.dumps(check, indent=2) + "\n")
+    write_label_check(train, data, mcfg, params, res, log)
     (res / "loss.json").write_text(json.dumps({k: hist[k] for k in ("step", "train_loss", "val", "wall_s")},
                                               indent=1) + "\n")
     (res / "config.json").write_text(json.dumps({"model": mcfg.to_dict(), "n_params": cma.count_params(params),

@@ -14,11 +14,18 @@ Decision history of each pose (what the baseline's hint reads besides the pose: 
   * the start pose: `n_decisions` 0, `prev_position` = the start (the evaluator's first decision: the
     baseline's L1 hint is then always "take off", fewer than 6 logged frames);
   * an on/off-path pose at arc length s: `n_decisions` 1 (any count >= 1 reads the same) and `prev_position`
-    = where the UAV was one decision earlier: the reference point at arc length max(0, s - d),
-    d ~ U(`prev_step_min`, `prev_step_max`) m (5-10 m: a decision's step; the CMA greedy step is ~8 m),
-    plus u times the pose's own offset from its path point (u ~ U(0, 1): the UAV drifted off the path during
-    the last decision, or was already that far off), plus horizontal N(0, `prev_noise`) m per axis. A pose
-    that falls back to its path point (clearance) takes the previous position built for that path point.
+    = where the UAV was one decision earlier, d ~ U(`prev_step_min`, `prev_step_max`) m back (5-10 m: a
+    decision's step; the CMA greedy step is ~8 m), per `prev_mode`:
+      "heading" (default): d metres behind the pose along its yaw, plus horizontal N(0, `prev_noise`) m per
+        axis; height: the pose's minus the path's climb over those d metres. This is what the evaluator
+        produces: a flight holds the yaw that faces its waypoint (`quadrotor.desired_yaw`), so after a decision
+        the UAV faces its last move, and the baseline's turn rule (angle between the last move and the target
+        direction) reads left / right relative to the heading the network sees;
+      "path": the reference point d metres of arc length back, plus u times the pose's own offset from its
+        path point (u ~ U(0, 1)), plus the same noise: the last move follows the path while the pose's yaw
+        noise is independent of it (a first retrain used this; see docs/learned.md).
+    Only the horizontal part of the last move enters the hint. A pose that falls back to its path point
+    (clearance) takes the previous position built for that point.
   These draws use their own random stream ([seed, index, 1]), so the poses are those of the legacy demos.
 Observation at each pose: the five depth views (JAX caster, `resolution`^2, batched over poses and chunked over
 episodes), the hint of assistant level `hint_level` (default "L1", the baseline's own rule), computed exactly
@@ -140,6 +147,7 @@ class DemoConfig:
     prev_step_min: float = 5.0          # m: the previous decision's position lies U(min, max) back along the path
     prev_step_max: float = 10.0
     prev_noise: float = 1.0             # m: horizontal N(0, .) per axis on the previous position
+    prev_mode: str = "heading"          # "heading": the last move along the pose's yaw; "path": along the path
 
     def key(self) -> str:
         blob = json.dumps(dataclasses.asdict(self), sort_keys=True) + "|" + "|".join(text.vocabulary())
@@ -184,23 +192,28 @@ def _episode_poses(ep, index: int, cfg: DemoConfig):
     return pos, base, yaw, kind, arc
 
 
-def _previous_positions(ep, index: int, cfg: DemoConfig, pos, base, kind, arc):
+def _previous_positions(ep, index: int, cfg: DemoConfig, pos, base, yaw, kind, arc):
     """(prev, prev_base, n_decisions) for the poses of `_episode_poses`: the position one decision earlier for
-    the pose and for its on-path fallback, and the decision count (see the module docstring)."""
+    the pose and for its on-path fallback, and the decision count (see the module docstring, `prev_mode`)."""
+    if cfg.prev_mode not in ("heading", "path"):
+        raise ValueError(f"prev_mode must be 'heading' or 'path', got {cfg.prev_mode!r}")
     rng = np.random.default_rng([cfg.seed, index, 1])
     path = np.asarray(ep.reference_path, float)
-    n = len(pos)
     prev, prev_base = pos.copy(), base.copy()
     n_dec = (kind != 0).astype(np.int32)
-    for k in range(n):
+    for k in range(len(pos)):
         if kind[k] == 0:
             continue
         d = rng.uniform(cfg.prev_step_min, cfg.prev_step_max)
         u = rng.uniform()
         noise = np.array([*rng.normal(0.0, cfg.prev_noise, 2), 0.0])
-        back = point_at(path, max(0.0, arc[k] - d)) + noise
-        prev_base[k] = back
-        prev[k] = back + u * (pos[k] - base[k])
+        back = point_at(path, max(0.0, arc[k] - d))
+        if cfg.prev_mode == "heading":
+            step = np.array([d * math.cos(yaw[k]), d * math.sin(yaw[k]), base[k][2] - back[2]])
+            prev[k], prev_base[k] = pos[k] - step + noise, base[k] - step + noise
+        else:
+            prev_base[k] = back + noise
+            prev[k] = back + noise + u * (pos[k] - base[k])
     return prev, prev_base, n_dec
 
 
@@ -265,7 +278,7 @@ def build_demos(cfg: DemoConfig = DemoConfig(), split: str = TRAIN_SPLIT, log=pr
             g = Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms])
             geoms.append(collision.to_device_geoms(g, pad))
             pos, base, yaw, kind, arc = _episode_poses(ep, i, cfg)
-            prev, prev_base, n_dec = _previous_positions(ep, i, cfg, pos, base, kind, arc)
+            prev, prev_base, n_dec = _previous_positions(ep, i, cfg, pos, base, yaw, kind, arc)
             P.append(pos), B.append(base), Y.append(yaw), Q.append(prev), QB.append(prev_base), N.append(n_dec)
         paths, valid = _padded([refs[i] for i in idx], p_max)
         paths_la, valid_la = _padded([refs_la[i] for i in idx], p_max_la)

@@ -299,8 +299,20 @@ def _horizontal_angle_deg(a, b):
     return np.where((na > 1e-6) & (nb > 1e-6), ang, np.nan)
 
 
+def _to_move_frame(data: dict, body):
+    """(N, 3) body-frame vectors turned into the frame of each pose's last horizontal move (x along
+    position - prev_position, y left, z up); poses without one (decision 0, or a move under 0.5 m) keep the
+    body frame."""
+    move = (data["position"] - data["prev_position"]).astype(np.float64)
+    ok = (np.asarray(data["n_decisions"]) > 0) & (np.hypot(move[:, 0], move[:, 1]) > 0.5)
+    rel = np.where(ok, data["yaw"].astype(np.float64) - np.arctan2(move[:, 1], move[:, 0]), 0.0)
+    c, s = np.cos(rel), np.sin(rel)
+    b = np.asarray(body, np.float64)
+    return np.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1], b[:, 2]], -1)
+
+
 def label_check(data: dict, hint_fields=("hint", "hint_lookahead"), cfg: cma.CMAConfig | None = None, params=None,
-                batch: int = 512) -> dict:
+                batch: int = 512, frame: str = "body") -> dict:
     """How much of the label (body-frame expert waypoint, m) the hint alone gives away, on the validation poses.
 
     Predictors fitted on the training poses only and scored on all validation poses:
@@ -311,9 +323,15 @@ def label_check(data: dict, hint_fields=("hint", "hint_lookahead"), cfg: cma.CMA
       * "network" (when `params` is given): the CMA policy's greedy proposal (mode 0), all inputs.
     Each reports the mean Euclidean error (m), the mean horizontal-direction error (deg, poses whose label has
     a horizontal part) and, for the lookups, the fraction of the constant's squared error the table explains
-    (R^2 = 1 - SSE_lookup / SSE_constant, over the 3 components)."""
+    (R^2 = 1 - SSE_lookup / SSE_constant, over the 3 components).
+    frame: "body" (default) fits and scores the labels as the network sees them (x along the yaw); "move" turns
+    labels (and the network's proposals) into the frame of the pose's last move (`_to_move_frame`), the frame
+    the baseline's turn rule reads (network errors are the same in both frames)."""
+    if frame not in ("body", "move"):
+        raise ValueError(f"frame must be 'body' or 'move', got {frame!r}")
+    to_frame = (lambda v: np.asarray(v, np.float64)) if frame == "body" else (lambda v: _to_move_frame(data, v))  # noqa: E731
     is_val = data["is_val"].astype(bool)
-    label = data["label"].astype(np.float64)
+    label = to_frame(data["label"])
     tr, va = label[~is_val], label[is_val]
     if len(va) == 0:
         raise ValueError("label_check needs validation poses")
@@ -324,7 +342,7 @@ def label_check(data: dict, hint_fields=("hint", "hint_lookahead"), cfg: cma.CMA
 
     const = tr.mean(0)
     sse_const = float(np.sum((va - const) ** 2))
-    out = {"n_train": int(len(tr)), "n_val": int(len(va)),
+    out = {"frame": frame, "n_train": int(len(tr)), "n_val": int(len(va)),
            "mean_label_norm_m": float(np.linalg.norm(va, axis=-1).mean()),
            "constant": score(np.broadcast_to(const, va.shape))}
     for field in hint_fields:
@@ -344,7 +362,9 @@ def label_check(data: dict, hint_fields=("hint", "hint_lookahead"), cfg: cma.CMA
             n = len(idx[i:i + batch])
             mix = _forward(cfg, params, b, jnp.zeros((n, 3)), jnp.zeros(n, jnp.int32))
             preds.append(np.asarray(cma.greedy(*mix), np.float64))
-        pred = np.concatenate(preds)
+        pred = np.zeros_like(label)
+        pred[is_val] = np.concatenate(preds)
+        pred = to_frame(pred)[is_val]
         res = score(pred)
         res["r2"] = 1.0 - float(np.sum((va - pred) ** 2)) / sse_const
         out["network"] = res
