@@ -112,8 +112,13 @@ def test_demo_hints_are_the_baselines_l1(data):
     start = kind == 0
     np.testing.assert_array_equal(data["prev_position"][start], data["position"][start])
     assert (data["hint"][start] == assistant.HINT_TAKEOFF).all()
-    step = np.linalg.norm(data["position"][~start] - data["prev_position"][~start], axis=-1)
-    assert 3.0 < step.mean() < 15.0, step                  # about one decision's step back
+    # prev_mode "heading" (the default): the last move is 5-10 m along the pose's yaw, N(0, 1 m) noise per axis
+    move = (data["position"] - data["prev_position"])[~start].astype(float)
+    yaw = data["yaw"][~start].astype(float)
+    along = move[:, 0] * np.cos(yaw) + move[:, 1] * np.sin(yaw)
+    across = -move[:, 0] * np.sin(yaw) + move[:, 1] * np.cos(yaw)
+    assert (along > 5.0 - 4.0).all() and (along < 10.0 + 4.0).all() and (np.abs(across) < 4.0).all()
+    assert 5.0 < along.mean() < 10.0
     checked = 0
     for i in np.flatnonzero(~start):
         ep = eps[data["episode"][i]]
@@ -127,6 +132,38 @@ def test_demo_hints_are_the_baselines_l1(data):
     assert checked >= 20
     assert len(set(data["hint"][~start].tolist())) >= 3     # not a vacuous check: several hints occur
     assert not np.array_equal(data["hint"], data["hint_lookahead"])   # the legacy hint is a different rule
+
+
+def test_previous_positions_by_hand():
+    """The previous decision's position, noise off: "heading" d m behind along the yaw (height: the path's climb
+    over d), "path" d m of arc back on the path plus u times the pose's offset; the start keeps its position."""
+    from types import SimpleNamespace
+    ep = SimpleNamespace(reference_path=np.array([[0.0, 0, 10], [30, 0, 10], [30, 0, 40]]))
+    pos = np.array([[0.0, 0, 10], [20, 0, 10], [22, 3, 9], [30, 0, 25]])      # start, on, off, on (climbing)
+    base = np.array([[0.0, 0, 10], [20, 0, 10], [20, 0, 10], [30, 0, 25]])
+    arc = np.array([0.0, 20.0, 20.0, 45.0])
+    yaw = np.array([0.0, math.pi / 2, 0.0, math.pi])
+    kind = np.array([0, 1, 2, 1])
+    for mode in ("heading", "path"):
+        cfg = demos.DemoConfig(prev_noise=0.0, prev_mode=mode)
+        prev, prev_base, n_dec = demos._previous_positions(ep, 7, cfg, pos, base, yaw, kind, arc)
+        np.testing.assert_array_equal(n_dec, [0, 1, 1, 1])
+        np.testing.assert_array_equal(prev[0], pos[0])
+        rng = np.random.default_rng([0, 7, 1])                 # the documented stream: d, u, 2 noise draws
+        for k in (1, 2, 3):
+            d, u = rng.uniform(5.0, 10.0), rng.uniform()
+            rng.normal(0.0, 0.0, 2)
+            # arc 20 - d lies on the first (level) segment; arc 45 - d on the vertical one (x 30, z 10 + 15 - d)
+            back = np.array([arc[k] - d, 0.0, 10.0]) if k < 3 else np.array([30.0, 0.0, 25.0 - d])
+            if mode == "heading":
+                step = np.array([d * math.cos(yaw[k]), d * math.sin(yaw[k]), base[k][2] - back[2]])
+                np.testing.assert_allclose(prev[k], pos[k] - step, atol=1e-9)
+                np.testing.assert_allclose(prev_base[k], base[k] - step, atol=1e-9)
+            else:
+                np.testing.assert_allclose(prev_base[k], back, atol=1e-9)
+                np.testing.assert_allclose(prev[k], back + u * (pos[k] - base[k]), atol=1e-9)
+    with pytest.raises(ValueError, match="prev_mode"):
+        demos._previous_positions(ep, 7, demos.DemoConfig(prev_mode="nope"), pos, base, yaw, kind, arc)
 
 
 def test_label_check_by_hand():
