@@ -6,6 +6,9 @@ seeded minibatches; the same network is trained for both modes:
                     length U(0, 12) m) -> the expert waypoint.
 Each minibatch is split `refine_fraction` refine / rest propose. Validation uses fixed perturbations.
 
+`label_check`: how much of the label a lookup table on the hint alone predicts, against a constant and the network
+(validation poses; docs/learned.md "Does the hint give the label away?").
+
 Checkpoint (`save_checkpoint` / `load_checkpoint`): `<dir>/params.msgpack` (flax.serialization) and
 `<dir>/model.json` (model config, vocabulary size and hash, parameter count, training summary).
 """
