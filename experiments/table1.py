@@ -123,7 +123,7 @@ def main():
         if len(method) > 8:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
-        run_dir = out / "runs" / slug(label)
+        run_dir = out / "runs" / args.protocol / slug(label)
         _, metrics, timing = EV.evaluate(eps, config, params, out_dir=run_dir, evaluator=ev,
                                          run_config=run_config, resume=True, seed=args.seed)
         timing_file = run_dir / "timing.json"    # a resumed method keeps the wall time of the run that made it
