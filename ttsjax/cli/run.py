@@ -17,6 +17,9 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_option_arguments(p, [o for o in OPTIONS.values() if o.cli and o.group is None])
+    p.add_argument("--detector-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a knob of the baseline stop detector (repeatable): px50, px_scale, vis_power, sim_power, "
+                        "resolution, max_box_w, max_box_h (docs/protocol.md)")
     add_vlm_arguments(p)
     p.set_defaults(func=cmd_run)
     return p

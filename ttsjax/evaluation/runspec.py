@@ -68,11 +68,42 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
 PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule")
 
 
+def detector_knobs(args) -> tuple[dict, list[str]]:
+    """({DetectorParams field: value}, problems) of `args.detector_param` (a list of "NAME=VALUE" strings, from
+    `--detector-param`): each name a `DetectorParams` field, each value a finite number in the field's range."""
+    import math
+
+    from ttsjax.evaluation.options import range_problem
+    from ttsjax.sim.detector import detector_knob_ranges
+
+    ranges = detector_knob_ranges()
+    knobs, problems = {}, []
+    for item in getattr(args, "detector_param", None) or []:
+        name, eq, text = str(item).partition("=")
+        name = name.strip()
+        if not eq or name not in ranges:
+            problems.append(f"--detector-param {item!r}: expected NAME=VALUE with NAME one of {', '.join(ranges)}")
+            continue
+        try:
+            value = float(text)
+        except ValueError:
+            problems.append(f"--detector-param {name} must be a number, got {text!r}")
+            continue
+        if not math.isfinite(value):
+            problems.append(f"--detector-param {name} must be finite, got {text!r}")
+        elif problem := range_problem(value, f"--detector-param {name}", **ranges[name]):
+            problems.append(problem)
+        else:
+            knobs[name] = value
+    return knobs, problems
+
+
 def value_problems(args, cli_names: bool = True) -> list[str]:
     """Range checks of the numbers (from the `RunOptions` metadata) and combinations no run can make; option
     names as `--max-speed`, or as grid keys `max_speed`. Runs before anything is built or written."""
     name = (lambda d: "--" + d.replace("_", "-")) if cli_names else (lambda d: d)
     out = [p for key, o in OPTIONS.items() if (p := o.problem(getattr(args, key, None), name(key)))]
+    out += detector_knobs(args)[1]
     if getattr(args, "vlm", None) is not None and args.safety == "geometric":
         # the geometric term scores against obstacle geometry, which never reaches a host proposer's step
         out.append(f"{name('vlm')} cannot be combined with {name('safety')} geometric (a real VLM's candidates "
@@ -102,8 +133,9 @@ def eval_params(ev, args):
         value = getattr(args, key, None)
         value = preset.get(key) if value is None else value
         stops[key] = getattr(params, key) if value is None else jnp.float32(value)
+    detector = params.detector.replace(**{k: jnp.float32(v) for k, v in detector_knobs(args)[0].items()})
     return params.replace(
-        proposer=prop, max_speed=jnp.float32(args.max_speed), **stops,
+        proposer=prop, max_speed=jnp.float32(args.max_speed), **stops, detector=detector,
         score=params.score.replace(weights=jnp.asarray(args.weights, jnp.float32), alpha=jnp.float32(args.alpha),
                                    roi=jnp.float32(args.roi)))
 
@@ -139,7 +171,8 @@ def run_config(args, splits, eps, config, ev, host, params, out, command: str = 
         "episode_ids_hash": ids_hash([e.episode_id for e in eps]), "par": args.par, "ser": args.ser,
         "weights": args.weights, "alpha": args.alpha, "roi": args.roi, "reflection": args.reflection,
         "max_speed": args.max_speed, "protocol": args.protocol,
-        "false_stop_prob": float(params.false_stop_prob), "detect_prob": float(params.detect_prob), "seed": args.seed,
+        "false_stop_prob": float(params.false_stop_prob), "detect_prob": float(params.detect_prob),
+        "detector_params": params_dict(params.detector), "seed": args.seed,
         "eval": dataclasses.asdict(config), "proposer_params": params_dict(params.proposer),
         "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
         "checkpoint": checkpoint_info(ev.proposer),
