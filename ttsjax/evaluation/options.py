@@ -116,7 +116,8 @@ class RunOptions:
                         "docs/protocol.md", choices=("baseline", "legacy"))
     par: int = opt("posint", 3, "traced", "parallel candidates N")
     ser: int = opt("posint", 2, "traced", "serial refinement rounds M (1 = none)")
-    safety: str = opt("str", "paper", "static", "paper, corridor, geometric")
+    safety: str = opt("str", "paper", "static", "paper, paper_view, paper_pixel (readings of the published term, "
+                      "docs/protocol.md), corridor, geometric")
     goal_mode: str = opt("str", "oracle", "static", "oracle, bearing, estimate")
     weights: tuple = opt("weights", [0.5, 0.3, 0.2], "traced", "w_obs,w_tar,w_prog")
     alpha: float = opt("float", 10.0, "traced", "progress scale alpha, metres", **POSITIVE)
