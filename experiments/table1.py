@@ -146,12 +146,12 @@ def main():
             m = metrics.get(s, {})
             table_csv.append({"method": label, "protocol": args.protocol, "split": s, **{k: m.get(k) for k in (
                 "n", "NE", "SR", "OSR", "SPL", "collision", "tokens", "decisions")},
-                **{k: v for k, v in m.items() if k.startswith("cause_") and not k.endswith("_ci")},
+                **{k: v for k, v in m.items() if k.startswith("cause_") and not k.endswith(("_ci", "_n"))},
                 **{f"{k}_lo": (m.get(f"{k}_ci") or [None, None])[0] for k in ("SR", "OSR", "SPL", "NE")},
                 **{f"{k}_hi": (m.get(f"{k}_ci") or [None, None])[1] for k in ("SR", "OSR", "SPL", "NE")}})
     md.append("")
     causes = sorted({k for _, _, m in rows for s in SPLITS for k in m.get(s, {})
-                     if k.startswith("cause_") and not k.endswith("_ci")})
+                     if k.startswith("cause_") and not k.endswith(("_ci", "_n"))})
     if causes:  # how each row's episodes ended (docs/results.md: the primary cause of each episode)
         md += ["How episodes ended (% of each split's episodes, ts / uo / um):", "",
                "| method | " + " | ".join(c[len("cause_"):].replace("_", " ") for c in causes) + " |",
