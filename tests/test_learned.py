@@ -146,7 +146,7 @@ def test_previous_positions_by_hand():
     kind = np.array([0, 1, 2, 1])
     for mode in ("heading", "path"):
         cfg = demos.DemoConfig(prev_noise=0.0, prev_mode=mode)
-        prev, prev_base, n_dec = demos._previous_positions(ep, 7, cfg, pos, base, yaw, kind, arc)
+        prev, prev_base, n_dec = demos.previous_positions(ep, 7, cfg, pos, base, yaw, kind, arc)
         np.testing.assert_array_equal(n_dec, [0, 1, 1, 1])
         np.testing.assert_array_equal(prev[0], pos[0])
         rng = np.random.default_rng([0, 7, 1])                 # the documented stream: d, u, 2 noise draws
@@ -163,7 +163,7 @@ def test_previous_positions_by_hand():
                 np.testing.assert_allclose(prev_base[k], back, atol=1e-9)
                 np.testing.assert_allclose(prev[k], back + u * (pos[k] - base[k]), atol=1e-9)
     with pytest.raises(ValueError, match="prev_mode"):
-        demos._previous_positions(ep, 7, demos.DemoConfig(prev_mode="nope"), pos, base, yaw, kind, arc)
+        demos.previous_positions(ep, 7, demos.DemoConfig(prev_mode="nope"), pos, base, yaw, kind, arc)
 
 
 def test_label_check_by_hand():

@@ -192,7 +192,7 @@ def _episode_poses(ep, index: int, cfg: DemoConfig):
     return pos, base, yaw, kind, arc
 
 
-def _previous_positions(ep, index: int, cfg: DemoConfig, pos, base, yaw, kind, arc):
+def previous_positions(ep, index: int, cfg: DemoConfig, pos, base, yaw, kind, arc):
     """(prev, prev_base, n_decisions) for the poses of `_episode_poses`: the position one decision earlier for
     the pose and for its on-path fallback, and the decision count (see the module docstring, `prev_mode`)."""
     if cfg.prev_mode not in ("heading", "path"):
@@ -278,7 +278,7 @@ def build_demos(cfg: DemoConfig = DemoConfig(), split: str = TRAIN_SPLIT, log=pr
             g = Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms])
             geoms.append(collision.to_device_geoms(g, pad))
             pos, base, yaw, kind, arc = _episode_poses(ep, i, cfg)
-            prev, prev_base, n_dec = _previous_positions(ep, i, cfg, pos, base, yaw, kind, arc)
+            prev, prev_base, n_dec = previous_positions(ep, i, cfg, pos, base, yaw, kind, arc)
             P.append(pos), B.append(base), Y.append(yaw), Q.append(prev), QB.append(prev_base), N.append(n_dec)
         paths, valid = _padded([refs[i] for i in idx], p_max)
         paths_la, valid_la = _padded([refs_la[i] for i in idx], p_max_la)
