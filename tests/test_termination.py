@@ -18,6 +18,7 @@ import pytest
 
 from ttsjax.evaluation import loop as EV
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation import protocol
 from ttsjax.evaluation import results as R
 from ttsjax.evaluation.env import EpisodeArrays, LoopState
 from ttsjax.sim import collision, flight
@@ -25,8 +26,9 @@ from ttsjax.world import episodes
 from ttsjax.world.scene import Geoms
 
 WINDOW, MAX_DECISIONS = 3, 5
+LEGACY = protocol.PROTOCOLS["legacy"]["config"]   # the rules these hand-built cases test (docs/protocol.md)
 CONFIG = EV.EvalConfig(proposer="straight", p_max=1, s_max=1, engine="rigid", resolution=8, batch_size=1,
-                       no_progress_window=WINDOW, max_decisions=MAX_DECISIONS, max_distractors=1)
+                       no_progress_window=WINDOW, max_decisions=MAX_DECISIONS, max_distractors=1, **LEGACY)
 TARGET = np.array([10.0, 0.0, 4.0])        # a 1 m box; seen from (0, 0, 5) facing +x (see test_detector_assistant)
 DISTRACTOR = np.array([10.0, 50.0, 4.0])   # a look-alike 50 m away from the target
 FAR = np.array([-100.0, 0.0, 5.0])         # nothing in view (facing away from both)
@@ -214,7 +216,7 @@ def test_metric_kernels_and_stored_columns_match_the_hand_values():
     assert metrics["SPL"] == pytest.approx(100 * 75.0 / 140.0 / 5)
     assert metrics["NE"] == pytest.approx((np.sqrt(125.0) + 10 + 125 + 75 + 5) / 5)
     assert metrics["collision"] == pytest.approx(20.0) and metrics["stopped_early"] == pytest.approx(20.0)
-    for t in EV.TERMINATIONS:
+    for t in EV.TERMINATIONS[:4]:      # the default metrics' codes (the baseline rules': test_baseline_rules)
         assert metrics[f"term_{t}"] == pytest.approx(100 * sum(r.termination == t for r in records) / 5), t
     assert metrics["decisions"] == pytest.approx((3 + 2 + 3 + 2 + 2) / 5)
 
@@ -237,7 +239,7 @@ def test_flying_away_from_the_target_ends_no_progress_after_the_window():
     """`straight` with a negative step flies directly away from the target: the distance grows every decision,
     so the episode ends "no_progress" at decision `no_progress_window`, well before the step limit."""
     cfg = EV.EvalConfig(proposer="straight", p_max=1, s_max=1, engine="rigid", resolution=8, batch_size=2,
-                        decision_time=2.0, max_decisions=12, no_progress_window=WINDOW)
+                        decision_time=2.0, max_decisions=12, no_progress_window=WINDOW, **LEGACY)
     ev = EV.Evaluator(cfg)
     params = ev.default_params()
     params = params.replace(proposer=params.proposer.replace(step_max=jnp.float32(-4.0)))

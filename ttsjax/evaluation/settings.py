@@ -15,23 +15,52 @@ import jax.numpy as jnp
 from flax import struct
 
 from ttsjax.evaluation import metrics as M
-from ttsjax.policy import pipeline, registry
+from ttsjax.policy import perception, pipeline, registry
 from ttsjax.sim import assistant, flight
 from ttsjax.sim import depth as depth_lib
+from ttsjax.sim.detector import DetectorParams
 from ttsjax.sim.quadrotor import ControllerGains
 from ttsjax.world.episodes import MAX_DISTRACTORS
 
 TERM_RUNNING = -1
-TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps")
-T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS = range(4)
 # How a run's last episodes are batched once the queue is empty (ttsjax.evaluation.batching): "full" keeps
 # batch_size slots to the end (the baseline loop), "shrink" moves them into smaller static batches.
 TAIL_MODES = ("full", "shrink")
+TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps", "stuck", "stopped_far")
+T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS, T_STUCK, T_STOPPED_FAR = range(6)
+DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.detector)
+# EvalParams (detect_prob, false_stop_prob) defaults per detector. "baseline": a large, fully visible target is
+# found with probability 0.9 per decision it is in view (GroundingDINO at box threshold 0.6 misses some clear
+# views); a look-alike identical to the target (similarity 1) would be taken for it as readily (0.9, scaled by
+# similarity ** sim_power, size and visibility). Reasoned, not fitted (issue 14 fits them). "oracle": the
+# legacy values (a visible target recognised with probability 0.6, no false stops).
+STOP_DEFAULTS = {"baseline": (0.9, 0.9), "oracle": (0.6, 0.0)}
+NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`."""
+    """Static evaluator settings (changing one recompiles). Traced values live in `EvalParams`.
+
+    The stop detector and the termination rules (what each does: `ttsjax.evaluation.loop`; the baseline's
+    rules they model: docs/protocol.md, "Stop detector and termination"). The defaults are the "baseline"
+    protocol (`ttsjax.evaluation.protocol`); `EvalConfig(**protocol.PROTOCOLS["legacy"]["config"])` gives the
+    rules of ttsjax before 2026-12-15:
+      detector: "baseline" (default: GroundingDINO's failure modes: apparent size, visibility, the box-size
+        rule, depth at the box centre; `ttsjax.sim.detector`, knobs `EvalParams.detector`) | "oracle" (line of
+        sight to the object's centre within stop_range).
+      no_progress_rule: "monotone" (default, the baseline's: the last 10 logged distances, the start's
+        included, never decrease) | "window" (the distance is not below the one `no_progress_window`
+        decisions ago).
+      stuck: True (default) | False: the baseline's depth-based stuck rules "close" and "distance" end the
+        episode "stuck", counted as a collision.
+      stuck_tiny_diff: False (default) | True: also its "tiny diff" rule (needs `stuck`; docs/protocol.md says
+        why it is off).
+      early_end: True (default) | False: the baseline's early-end rule: a stop farther than 20 m from the
+        target ends the episode ("stopped_far") once an oracle success has happened (a waypoint within 20 m).
+      perception: "apparent" (default: the surrogate recognises what its views show, `ttsjax.policy.perception`)
+        | "range" (anything within 40 m with a clear centre pixel).
+    """
 
     proposer: str = "surrogate"
     p_max: int = 3
@@ -40,6 +69,7 @@ class EvalConfig:
     goal_mode: str = "oracle"
     assistant: str = "L1"
     safety_notice: bool = True
+    perception: str = "apparent"     # the surrogate's perception mode: "apparent" or "range" (proposers.SurrogateVLM)
     depth_backend: str = "jax"
     resolution: int = 16
     engine: str = "mjx"
@@ -52,6 +82,11 @@ class EvalConfig:
     geom_bucket: int = 256
     path_bucket: int = 64
     tail: str = "full"
+    detector: str = "baseline"
+    no_progress_rule: str = "monotone"
+    stuck: bool = True
+    stuck_tiny_diff: bool = False
+    early_end: bool = True
 
     def __post_init__(self):
         if self.assistant not in assistant.LEVELS:
@@ -60,6 +95,7 @@ class EvalConfig:
             raise ValueError(f"unknown depth backend {self.depth_backend!r}; valid: {depth_lib.BACKENDS}")
         if self.engine not in flight.ENGINES:
             raise ValueError(f"unknown flight engine {self.engine!r}; valid: {flight.ENGINES}")
+        perception.check_perception(self.perception)
         if self.proposer not in registry.PROPOSERS:
             raise ValueError(f"unknown proposer {self.proposer!r}; valid: {sorted(registry.PROPOSERS)}")
         if not (1 <= self.resolution <= 256):
@@ -68,12 +104,32 @@ class EvalConfig:
             raise ValueError(f"unknown tail mode {self.tail!r}; valid: {TAIL_MODES}")
         if self.max_decisions < 1 or self.batch_size < 1:
             raise ValueError("max_decisions and batch_size must be >= 1")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"unknown detector {self.detector!r}; valid: {DETECTORS}")
+        if self.no_progress_rule not in NO_PROGRESS_RULES:
+            raise ValueError(f"unknown no_progress_rule {self.no_progress_rule!r}; valid: {NO_PROGRESS_RULES}")
+        for name in ("stuck", "stuck_tiny_diff", "early_end"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.stuck_tiny_diff and not self.stuck:
+            raise ValueError("stuck_tiny_diff=True needs stuck=True (it is one of the stuck rules)")
         pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode)
+
+    @property
+    def baseline_rules(self) -> bool:
+        """Whether any of the baseline's detector / termination options is on (then the results also report
+        the new termination codes and the failure causes: `metric_names`)."""
+        return (self.detector != "oracle" or self.no_progress_rule != "window" or self.stuck
+                or self.early_end)
 
 
 @struct.dataclass
 class EvalParams:
-    """Traced evaluator parameters: sweeping them never recompiles."""
+    """Traced evaluator parameters: sweeping them never recompiles. detect_prob: probability that a
+    detectable target is recognised per decision (the "baseline" detector's peak probability); false_stop_prob:
+    the same for a seen look-alike distractor (the baseline detector scales it by similarity ** sim_power);
+    detector: the "baseline" detector's knobs (`DetectorParams`, defaults reasoned, not fitted; unused by
+    the "oracle" detector)."""
 
     par: jax.Array
     ser: jax.Array
@@ -83,6 +139,14 @@ class EvalParams:
     max_speed: jax.Array = 2.0
     false_stop_prob: jax.Array = 0.0
     detect_prob: jax.Array = 0.6
+    detector: DetectorParams = DetectorParams()
+
+
+def metric_names(config: EvalConfig) -> tuple[str, ...]:
+    """The metrics a run of `config` reports: `metrics.DEFAULT_METRICS`, plus the new termination codes and the
+    failure causes (`metrics.BASELINE_RULE_METRICS`) when any baseline rule is on (a default run's
+    metrics.json stays as it was)."""
+    return M.DEFAULT_METRICS + (M.BASELINE_RULE_METRICS if config.baseline_rules else ())
 
 
 def stack_params(params: Sequence[EvalParams]) -> EvalParams:
