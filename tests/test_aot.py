@@ -75,7 +75,10 @@ def test_the_package_digest_covers_the_code():
     assert aot.environment_salt("x") != aot.environment_salt("y")
 
 
-def test_the_evaluator_stores_pure_jax_steps_only():
+def test_the_evaluator_stores_pure_jax_steps_only_and_only_when_asked(monkeypatch):
+    cfg0 = dict(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12)
+    assert EV.Evaluator(EV.EvalConfig(**cfg0)).step.folder is None           # off by default
+    monkeypatch.setenv("TTSJAX_STORED_STEP", "1")
     folder = jax.config.jax_compilation_cache_dir         # conftest: the session's temporary cache
     assert folder
     # tests/test_batch_invariance.py's configuration at batch 1: its stored step is shared in a test session

@@ -1,6 +1,8 @@
 """The decision step kept on disk as a serialized `jax.export` artifact, so a new process skips tracing and
-lowering it: with a warm compilation cache those are most of the first decision (measured 2.5 s tracing and
-1.0 s lowering of the default MJX step against 0.8 s loading the compiled program, 2 cores).
+lowering it (opt-in: `Evaluator` uses it with TTSJAX_STORED_STEP=1 only, since XLA compiles the exported
+module 2-3x slower than the jitted step, a cost every cold run pays). With a warm compilation cache those
+are most of the first decision (measured 2.5 s tracing and 1.0 s lowering of the default MJX step against
+0.8 s loading the compiled program, 2 cores).
 
 `StoredStep(jitted, folder, salt)` is called like the jitted function. Per call signature (the arguments'
 tree structure, shapes, dtypes and weak types) it looks for `folder/<key>.jaxexport`: found, it loads the

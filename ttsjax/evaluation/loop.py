@@ -52,6 +52,7 @@ no-progress suppresses the decision's stop, so it effectively precedes success_s
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -101,10 +102,15 @@ class Evaluator:
         self.stats: dict = {}                            # host time by stage of the last run_many (batching)
 
     def _stored_step_place(self):
-        """(folder, salt) of the stored step (`ttsjax.evaluation.aot`): beside the persistent compilation cache,
-        for a pure JAX step whose proposer has only plain settings; (None, "") otherwise (plain jit)."""
+        """(folder, salt) of the stored step (`ttsjax.evaluation.aot`), opt-in with TTSJAX_STORED_STEP=1:
+        beside the persistent compilation cache, for a pure JAX step whose proposer has only plain settings;
+        (None, "") otherwise (plain jit). Off by default: XLA compiles the exported module 2-3x slower than the
+        jitted step (ci_ts, rigid, 8², batch 3: 34 s against 12 s of backend compile, 2 cores), which a cold
+        run pays in full, against the ~3.5 s of tracing and lowering a warm run saves."""
         folder = jax.config.jax_compilation_cache_dir
-        if not folder or not self.proposer.jax_native or self.config.depth_backend != "jax":
+        if os.environ.get("TTSJAX_STORED_STEP") != "1" or not folder:
+            return None, ""
+        if not self.proposer.jax_native or self.config.depth_backend != "jax":
             return None, ""
         if not all(v is None or isinstance(v, (bool, int, float, str)) for v in vars(self.proposer).values()):
             return None, ""
