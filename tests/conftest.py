@@ -2,7 +2,10 @@
 shared with CLI subprocesses through TTSJAX_JAX_CACHE (and the learned policy's demo cache through TTSJAX_CACHE),
 so the suite leaves nothing in ~, the repo or results/; the session fails if it wrote to the repo anyway.
 
-Set TTSJAX_TEST_JAX_CACHE to a folder to keep the compile cache between sessions (faster re-runs)."""
+Set TTSJAX_TEST_JAX_CACHE to a folder to keep the compile cache between sessions (faster re-runs).
+Under pytest-xdist (`-n 2`, the README's test command) the workers share the controller's temporary folder
+(TTSJAX_TEST_TMP, inherited when they start), so a program one worker compiled is a cache hit for the other;
+the controller alone removes it and checks the repository."""
 
 import os
 import shutil
@@ -15,7 +18,12 @@ from ttsjax.cli.common import setup_jax
 ROOT = Path(__file__).resolve().parents[1]
 # Chosen when conftest is imported, before any test module compiles anything (tmp_path_factory is not
 # available that early); removed at the end of the session.
-_tmp = Path(tempfile.mkdtemp(prefix="ttsjax-tests-"))
+_WORKER = "PYTEST_XDIST_WORKER" in os.environ
+if _WORKER and os.environ.get("TTSJAX_TEST_TMP"):
+    _tmp = Path(os.environ["TTSJAX_TEST_TMP"])
+else:
+    _tmp = Path(tempfile.mkdtemp(prefix="ttsjax-tests-"))
+    os.environ["TTSJAX_TEST_TMP"] = str(_tmp)
 _kept = os.environ.get("TTSJAX_TEST_JAX_CACHE")
 _cache = Path(_kept) if _kept else _tmp / "jax"
 os.environ["TTSJAX_JAX_CACHE"] = str(_cache)          # cli.common.setup_jax, in-process and in subprocesses
@@ -50,6 +58,8 @@ _before = repo_changes()
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if _WORKER:
+        return
     if not _kept:
         shutil.rmtree(_tmp, ignore_errors=True)
     new = sorted(repo_changes() - _before)

@@ -9,7 +9,8 @@ baseline loop's order, so episodes end and are reported in the same order). Per 
      one jitted call (`Programs.refill`: a scatter of the episodes and of their initial states, `env.init`
      vmapped inside the same program); a slot left empty is marked as padding (`real` False);
   3. with `tail == "shrink"` and the queue empty: move the live episodes into a smaller batch (below);
-  4. dispatch decision t + 1 (JAX dispatch is asynchronous: the device computes it during steps 5-6);
+  4. dispatch decision t + 1 (JAX dispatch is asynchronous: the device computes it during steps 5-6; a host
+     proposer's step blocks, so it is dispatched after step 6 instead: `overlap`);
   5. copy the log into a ring buffer of the last decisions (`LogRing`) and cut the rows of the episodes that
      ended at t out of it, one fancy index per log leaf;
   6. report progress; every `flush_every` finished items (and at the end) hand them to the consumer, which
@@ -198,7 +199,7 @@ class Finished:
 def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: Sequence[Episode], items,
                 seed: int, pads, *, tail: str = "full", flush_every: int | None = None,
                 on_decision: Callable[[int, int, int], None] | None = None, stats: dict | None = None,
-                prewarm: bool = False):
+                prewarm: bool = False, overlap: bool = True):
     """Fly `items` (episode position, configuration, stream index) through `env.config.batch_size` slots
     (the module docstring gives the order of work per decision). `step(eps, state, slot_config (b,),
     slot_items (b,) item index or -1)` runs one decision of the batch and returns (state, StepLog) without
@@ -209,7 +210,10 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     dispatch to its result: the device's time for it, plus any host work that outlasted it).
     prewarm: compile `step` at the smaller tail sizes on a background thread from the first decision on (by
     calling it once on a gathered part of the batch), so the tail rarely waits for a compile; only for a step
-    without side effects (a JAX-native proposer's), as the call is executed."""
+    without side effects (a JAX-native proposer's), as the call is executed.
+    overlap: dispatch decision t + 1 before decision t's bookkeeping and results (an asynchronous JAX step);
+    False for a step that blocks until its decision is made (a host proposer's, e.g. a VLM server): the
+    episodes that ended at t are handed over, and so committed, before the next decision's calls."""
     b_full = env.config.batch_size
     flush_every = flush_every or b_full
     sizes = tail_sizes(b_full, tail)
@@ -245,13 +249,18 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     finished: list[Finished] = []
     n_finished = 0
     t = 0                                            # the decision in flight
-    tic = time.perf_counter()
-    state, log = step(eps, state, slot_config[:b], slot_item[:b])
-    sent = time.perf_counter()
-    clock["dispatch"] += sent - tic
-    stats["batch_sizes"][b] = 1
+
+    def dispatch(eps, state, b, n_live):
+        """Decision t + 1 of the batch: (state, log, dispatch time, (batch size, live))."""
+        tic = time.perf_counter()
+        state, log = step(eps, state, slot_config[:b], slot_item[:b])
+        sent = time.perf_counter()
+        clock["dispatch"] += sent - tic
+        stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
+        return state, log, sent, (b, n_live)
+
     stats["trace"] = trace = []                      # per decision: (batch size, live, dispatch to result s)
-    sent_shape = (b, len(first))
+    state, log, sent, sent_shape = dispatch(eps, state, b, len(first))
     warm: dict[int, concurrent.futures.Future] = {}
     pool = None
     try:
@@ -315,13 +324,9 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
                             segments[int(j)].append((t + 1, s))
                     b = target
                     clock["tail"] += time.perf_counter() - tic
-            if n_live:
-                tic = time.perf_counter()
-                state, log = step(eps, state, slot_config[:b], slot_item[:b])
-                sent, sent_shape = time.perf_counter(), (b, n_live)
-                clock["dispatch"] += sent - tic
-                stats["batch_sizes"][b] = stats["batch_sizes"].get(b, 0) + 1
-            # ---- decision t's bookkeeping, while the device computes decision t + 1
+            if n_live and overlap:
+                state, log, sent, sent_shape = dispatch(eps, state, b, n_live)
+            # ---- decision t's bookkeeping, while the device computes decision t + 1 (overlap)
             tic = time.perf_counter()
             ring.write(t, host_log, oldest)
             if len(done):
@@ -351,6 +356,8 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
                 clock["consumer"] += time.perf_counter() - tic
             if not n_live:
                 break
+            if not overlap:
+                state, log, sent, sent_shape = dispatch(eps, state, b, n_live)
         stats["staging_total"] = staging.seconds
     finally:
         if pool is not None:

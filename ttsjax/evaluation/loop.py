@@ -207,7 +207,8 @@ class Evaluator:
         self.stats = {}
         for chunk in batching.batch_slots(self.env, self._programs, step, episodes, items, seed, pads,
                                           tail=self.config.tail, flush_every=flush_every, on_decision=on_decision,
-                                          stats=self.stats, prewarm=self.proposer.jax_native):
+                                          stats=self.stats, prewarm=self.proposer.jax_native,
+                                          overlap=self.proposer.jax_native):
             tic = time.perf_counter()
             for c in sorted({items[f.item][1] for f in chunk}):
                 mine = [f for f in chunk if items[f.item][1] == c]
