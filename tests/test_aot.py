@@ -75,6 +75,7 @@ def test_the_package_digest_covers_the_code():
     assert aot.environment_salt("x") != aot.environment_salt("y")
 
 
+@pytest.mark.slow   # ~50 s on 2 cores: XLA compiles the exported step 2-3x slower (why it is opt-in)
 def test_the_evaluator_stores_pure_jax_steps_only_and_only_when_asked(monkeypatch):
     cfg0 = dict(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12)
     assert EV.Evaluator(EV.EvalConfig(**cfg0)).step.folder is None           # off by default
