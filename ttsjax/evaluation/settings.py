@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from ttsjax.evaluation import metrics as M
@@ -150,10 +151,13 @@ def metric_names(config: EvalConfig) -> tuple[str, ...]:
 
 
 def stack_params(params: Sequence[EvalParams]) -> EvalParams:
-    """C parameter sets -> one EvalParams whose leaves have a leading configuration axis (C, ...)."""
+    """C parameter sets -> one EvalParams whose leaves have a leading configuration axis (C, ...). Every leaf
+    is strongly typed (its canonical dtype, weak type dropped): a parameter set by hand (`jnp.float32(3.0)`)
+    and the default one (a weak-typed Python float) then share one compiled step instead of compiling it
+    once per weak-type pattern (measured: 4 step compiles of ~10 s in one sweep test before, 2 after)."""
     if not params:
         raise ValueError("no parameter sets given")
-    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *params)
+    return jax.tree.map(lambda *a: jnp.asarray(np.stack([np.asarray(jnp.asarray(x)) for x in a])), *params)
 
 
 def take_params(stacked: EvalParams, index) -> EvalParams:
