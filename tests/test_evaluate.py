@@ -189,3 +189,20 @@ def test_run_many_rejects_bad_items(evaluator):
         list(evaluator.run_many(eps, [evaluator.default_params()], [(0, 1, 0)]))
     with pytest.raises(ValueError, match="0 configurations"):
         list(evaluator.run_many(eps, [], [(0, 0, 0)]))
+
+
+def test_stacked_parameters_are_strongly_typed_so_hand_set_ones_share_the_compiled_step():
+    """A parameter set by hand (a strong float32) and the default (weak-typed Python floats) stack to the same
+    avals, so one compiled step serves both (a weak-type difference is a new compile of the whole step)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ttsjax.evaluation.settings import stack_params
+
+    base = EV.Evaluator(CONFIG).default_params()
+    hand = base.replace(max_speed=jnp.float32(2.0), proposer=base.proposer.replace(step_median=jnp.float32(3.0)))
+    avals = [jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type), stack_params([p])) for p in (base, hand)]
+    assert avals[0] == avals[1]
+    assert not any(w for _, _, w in jax.tree.leaves(avals[0], is_leaf=lambda x: isinstance(x, tuple)))
+    both = stack_params([base, hand])
+    assert float(both.max_speed[1]) == 2.0 and float(both.proposer.step_median[1]) == 3.0
