@@ -38,6 +38,11 @@ from ttsjax.cli.common import setup_jax  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
 
+try:  # the preset the configuration follows (results name their protocol); absent before the protocols
+    from ttsjax.evaluation.protocol import name_of as protocol_name  # noqa: E402
+except ImportError:
+    protocol_name = lambda config: None  # noqa: E731
+
 
 def fused_step_seconds(ev, eps, pads, params, repeats):
     """Median seconds of one fused decision step on the first B episodes at their start poses."""
@@ -130,6 +135,7 @@ def main():
             keys = reps[0]["stats"]["seconds"].keys()
             stage_median = {k: float(np.median([x["stats"]["seconds"].get(k, 0.0) for x in reps])) for k in keys}
         out = {
+            "protocol": protocol_name(config),
             "engine": engine, "episodes": len(eps), "split": args.split, "B": b, "resolution": args.resolution,
             "par": args.par, "ser": args.ser, "tail": args.tail if has_tail else None,
             "writer": not args.no_writer,

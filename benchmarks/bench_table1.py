@@ -31,6 +31,11 @@ from ttsjax.cli.common import setup_jax  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
 
+try:  # the preset the configuration follows (results name their protocol); absent before the protocols
+    from ttsjax.evaluation.protocol import name_of as protocol_name  # noqa: E402
+except ImportError:
+    protocol_name = lambda config: None  # noqa: E731
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -75,6 +80,7 @@ def main():
         "command": "python benchmarks/bench_table1.py " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out"),
         "episodes": len(eps), "splits": {s: sum(e.split == s for e in eps) for s in splits},
+        "protocol": protocol_name(config),
         "config": {"engine": args.engine, "resolution": args.resolution, "batch_size": args.batch_size,
                    "par": args.par, "ser": args.ser, "depth_backend": args.depth_backend,
                    "tail": args.tail if has_tail else None,

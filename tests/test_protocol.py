@@ -84,3 +84,9 @@ class _FakeParams:
 
         self.proposer, self.detector = None, DetectorParams()
         self.false_stop_prob, self.detect_prob = np.float32(0.9), np.float32(0.9)
+
+
+def test_a_configuration_names_the_preset_it_follows():
+    assert protocol.name_of(settings.EvalConfig()) == "baseline"
+    assert protocol.name_of(settings.EvalConfig(**protocol.PROTOCOLS["legacy"]["config"])) == "legacy"
+    assert protocol.name_of(settings.EvalConfig(stuck=False)) == "custom"

@@ -53,3 +53,11 @@ def config_overrides(name: str, explicit: dict) -> dict:
 def param_defaults(name: str) -> dict:
     """Traced defaults of protocol `name` ({EvalParams field: value}); the evaluator's own defaults otherwise."""
     return dict(protocol(name)["params"])
+
+
+def name_of(config) -> str:
+    """The preset whose rules `config` (an EvalConfig) follows, or "custom" when it matches none."""
+    for name, preset in PROTOCOLS.items():
+        if all(getattr(config, k) == v for k, v in preset["config"].items()):
+            return name
+    return "custom"
