@@ -56,7 +56,7 @@ def _episode():
         target_points=pts(TARGET), target_points_valid=valid, target_size=jnp.ones(2, jnp.float32),
         distractor_points=pts(DISTRACTOR)[None], distractor_points_valid=valid[None],
         distractor_size=jnp.ones((1, 2), jnp.float32), distractor_similarity=jnp.ones(1, jnp.float32),
-        target_unseen=jnp.bool_(False))
+        target_unseen=jnp.bool_(False), stream=jnp.int32(0))
 
 
 class World:

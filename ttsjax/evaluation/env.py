@@ -4,6 +4,7 @@ the proposer), so the evaluator, the score grid, benchmarks and figures compose 
 
     env = Environment(config, quad, proposer)
     state = env.init(ep, seed, index)                       # one episode's LoopState
+    state, keys = env.split_keys(state)                     # batch: this decision's keys
     obs = env.observe(eps, state)                           # batch: depth views, hint
     decision = jax.vmap(env.decide)(keys, eps, obs, params) # one episode: Explore -> Refine -> Select
     state, end_position, stop = env.act(keys, eps, state, obs, decision, params)   # batch: fly, detect, end
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from typing import Sequence
 
 import jax
@@ -66,7 +68,9 @@ class EpisodeArrays:
     distractor_points (D, S, 3), distractor_points_valid (D, S), distractor_size (D, 2) (zeros / False for a
     padding distractor); distractor_similarity (D,) to the target type (`objects.similarity`, 0 padding);
     target_unseen () bool: the target type is of the "unseen" split.
-    The surrogate's "apparent" perception reads the same facts (`proposers.EpisodeInfo`)."""
+    The surrogate's "apparent" perception reads the same facts (`proposers.EpisodeInfo`).
+    stream () int32: the episode's random-stream id under `streams="crn"` (`episode_stream` of its id;
+    `episode_arrays` fills it; a hand-built episode must set it to run under "crn")."""
 
     geoms: collision.DeviceGeoms
     owner: jax.Array
@@ -88,6 +92,13 @@ class EpisodeArrays:
     distractor_size: jax.Array | None = None
     distractor_similarity: jax.Array | None = None
     target_unseen: jax.Array | None = None
+    stream: jax.Array | None = None
+
+
+def episode_stream(episode_id: str) -> int:
+    """The random-stream id of an episode under `streams="crn"`: CRC-32 of its id, masked to 31 bits (a
+    non-negative int32), so an episode draws the same numbers in any list, subset or order."""
+    return zlib.crc32(str(episode_id).encode()) & 0x7FFFFFFF
 
 
 OBJECT_SAMPLES = objects.SAMPLE_POINTS  # S: sample points per object
@@ -171,7 +182,8 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         target_size=jnp.asarray(objects.object_size(ep.target.type), jnp.float32),
         distractor_points=jnp.asarray(dpts), distractor_points_valid=jnp.asarray(dpv),
         distractor_size=jnp.asarray(dsize), distractor_similarity=jnp.asarray(dsim),
-        target_unseen=jnp.bool_(objects.get_type(ep.target.type).split == "unseen"))
+        target_unseen=jnp.bool_(objects.get_type(ep.target.type).split == "unseen"),
+        stream=jnp.int32(episode_stream(ep.episode_id)))
 
 
 def bearing_direction(ep: Episode) -> np.ndarray:
@@ -195,7 +207,8 @@ class Environment:
         self.config = config
         self.quad = quad
         self.proposer = proposer
-        self.pipe = pipeline.PipelineConfig(config.p_max, config.s_max, config.safety, config.goal_mode)
+        self.pipe = pipeline.PipelineConfig(config.p_max, config.s_max, config.safety, config.goal_mode,
+                                            config.streams)
         self.n_steps = max(1, int(round(config.decision_time / quad.timestep)))   # physics steps per decision
         self.fly = flight.make_flight(quad, config.engine, self.n_steps)
         self.depth_host = None
@@ -365,22 +378,37 @@ class Environment:
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
-    @staticmethod
-    def split_keys(state: LoopState):
-        """Per episode: the carried key for the next decision, and keys for this decision and its flight."""
-        keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
-        return state.replace(key=keys[:, 0]), keys
+    def split_keys(self, state: LoopState):
+        """Batch: (state, keys (B, 3, 2)): keys[:, 1] for this decision (`decide`), keys[:, 2] for its flight,
+        detector and termination (`act`). "crn": `split(fold_in(episode key, decision index), 3)`, the episode
+        key carried unchanged, so decision t's draws depend on (episode, t) alone; "legacy": the carried key is
+        split in three and keys[:, 0] carried to the next decision."""
+        if self.config.streams == "legacy":
+            keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
+            return state.replace(key=keys[:, 0]), keys
+        keys = jax.vmap(lambda k, t: jax.random.split(jax.random.fold_in(k, t), 3))(
+            state.key, state.step.astype(jnp.uint32))
+        return state, keys
 
     # ---- episodes in and out of slots ---------------------------------------------------------------------
     def init(self, ep: EpisodeArrays, seed: int, index: int) -> LoopState:
-        """Initial loop state of one episode; its random stream depends only on (seed, episode index)."""
+        """Initial loop state of one episode. Its key is `fold_in(PRNGKey(seed), s)` with s the episode's own
+        stream id `ep.stream` (`episode_stream` of its id) under `streams="crn"`, its position `index` in the
+        run's episode list under "legacy" (`index` is then unused by "crn")."""
+        if self.config.streams == "legacy":
+            stream = index
+        elif ep.stream is None:
+            raise ValueError('streams="crn" keys an episode by its stream id: build the EpisodeArrays with '
+                             "episode_arrays, or set stream (episode_stream of its id)")
+        else:
+            stream = ep.stream
         dist0 = jnp.linalg.norm(ep.start.qpos[:3] - ep.target)
         n_hist = MONOTONE_FRAMES if self.config.no_progress_rule == "monotone" else self.config.no_progress_window
         return LoopState(uav=ep.start, step=jnp.int32(0), active=ep.real, termination=jnp.int32(TERM_RUNNING),
                          stop_index=jnp.int32(-1), stop_position=jnp.full(3, jnp.nan, jnp.float32),
                          collision=jnp.bool_(False), tokens=jnp.int32(0),
                          dist_history=jnp.full(n_hist, dist0, jnp.float32),
-                         key=jax.random.fold_in(jax.random.PRNGKey(seed), index), oracle=jnp.bool_(False),
+                         key=jax.random.fold_in(jax.random.PRNGKey(seed), stream), oracle=jnp.bool_(False),
                          stop_source=jnp.int32(-1), prev_position=ep.start.qpos[:3],
                          help_history=assistant.initial_help_history(), target_detected=jnp.bool_(False))
 

@@ -133,6 +133,10 @@ class RunOptions:
     no_progress_rule: str | None = opt("str", None, "static", "monotone (the baseline's: 10 distances never "
                                        "decreasing) or window; default: the protocol's",
                                        choices=("monotone", "window"))
+    streams: str | None = opt("str", None, "static", "random streams: crn (common random numbers: every draw "
+                              "keyed by seed, episode id, decision, round and candidate, so runs that differ in "
+                              "Par, Ser or episode list share them) or legacy (keyed by the episode's position "
+                              "in the list); default: the protocol's", choices=("crn", "legacy"))
     no_safety_notice: bool = opt("bool", False, "static", "omit the safety notice from the first prompt")
     reflection: str = opt("str", "helps", "traced", "surrogate refinement regime", choices=("helps", "neutral"))
     depth_backend: str = opt("str", "jax", "static", "jax or mujoco")

@@ -7,11 +7,13 @@ can be regenerated exactly.
       modes of GroundingDINO on the 1024^2 front and down images (apparent size, visible fraction, the box-size
       rule, the depth at the box centre, look-alike false stops); the surrogate recognises what its 256^2 views
       show (apparent size, visible fraction, similarity); the 10-value monotone distance rule; the "stuck" rules
-      of `check_collision_by_depth` (as collisions); the early-end rule of `update_metric`.
+      of `check_collision_by_depth` (as collisions); the early-end rule of `update_metric`; common random
+      numbers (`streams="crn"`: draws keyed by episode id, decision, round and candidate).
   "legacy": ttsjax before the protocol work (results up to 2026-12-14): an exact ray-test stop detector
       (18 m, the target only, recognised with probability 0.6), the hint toward the reference path point 10 m
       ahead, range-based perception (40 m), the "no closer than 10 decisions ago" rule, no stuck rules, no false
-      stops. Oracles a real VLM never has: a stop is then always a success.
+      stops. Oracles a real VLM never has: a stop is then always a success. Its random streams too
+      (`streams="legacy"`: keyed by the episode's position in the list).
 
 `PROTOCOLS[name]` is {"config": EvalConfig field overrides, "params": EvalParams defaults}. An option the user
 sets explicitly (e.g. `--assistant L3`) overrides its protocol's value; `config.json` records the protocol and
@@ -23,12 +25,12 @@ from __future__ import annotations
 PROTOCOLS: dict[str, dict] = {
     "baseline": {
         "config": dict(assistant="L1", detector="baseline", perception="apparent", no_progress_rule="monotone",
-                       stuck=True, stuck_tiny_diff=False, early_end=True),
+                       stuck=True, stuck_tiny_diff=False, early_end=True, streams="crn"),
         "params": dict(detect_prob=0.9, false_stop_prob=0.9),   # = settings.STOP_DEFAULTS["baseline"]
     },
     "legacy": {
         "config": dict(assistant="L1_lookahead", detector="oracle", perception="range", no_progress_rule="window",
-                       stuck=False, stuck_tiny_diff=False, early_end=False),
+                       stuck=False, stuck_tiny_diff=False, early_end=False, streams="legacy"),
         "params": dict(detect_prob=0.6, false_stop_prob=0.0),
     },
 }

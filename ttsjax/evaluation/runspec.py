@@ -65,7 +65,7 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
 
 
 # The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`).
-PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule")
+PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule", "streams")
 
 
 def detector_knobs(args) -> tuple[dict, list[str]]:

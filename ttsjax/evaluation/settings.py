@@ -61,6 +61,13 @@ class EvalConfig:
         target ends the episode ("stopped_far") once an oracle success has happened (a waypoint within 20 m).
       perception: "apparent" (default: the surrogate recognises what its views show, `ttsjax.policy.perception`)
         | "range" (anything within 40 m with a clear centre pixel).
+    Random streams:
+      streams: "crn" (default: common random numbers; an episode's key is `fold_in(PRNGKey(seed),
+        episode_stream(episode_id))`, decision t's `fold_in(episode key, t)`, candidate i's and refinement
+        round r's by `fold_in` too (`ttsjax.policy.pipeline`), so a draw depends on (seed, episode id, decision,
+        round, candidate) only: not on the episode's position in the list, Par, Ser, p_max or s_max) |
+        "legacy" (the derivation of results made before it: the episode's position in the list, a chain of
+        splits per decision, `split` over the compiled p_max / s_max).
     """
 
     proposer: str = "surrogate"
@@ -88,6 +95,7 @@ class EvalConfig:
     stuck: bool = True
     stuck_tiny_diff: bool = False
     early_end: bool = True
+    streams: str = "crn"
 
     def __post_init__(self):
         if self.assistant not in assistant.LEVELS:
@@ -114,7 +122,7 @@ class EvalConfig:
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.stuck_tiny_diff and not self.stuck:
             raise ValueError("stuck_tiny_diff=True needs stuck=True (it is one of the stuck rules)")
-        pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode)
+        pipeline.PipelineConfig(self.p_max, self.s_max, self.safety, self.goal_mode, self.streams)
 
     @property
     def baseline_rules(self) -> bool:

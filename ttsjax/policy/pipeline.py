@@ -4,6 +4,14 @@ Explore: Par independent proposer calls. Refine: each candidate goes through Ser
 (Ser = 1: none). Select: the scorer's argmax over the final candidates. Par and Ser are traced integers up to
 static maxima (`p_max`, `s_max`), so one compiled program serves every Par <= p_max and Ser <= s_max; calls
 beyond Par or Ser are computed but masked out of the selection and the token count.
+
+Random streams (`PipelineConfig.streams`): "crn" (default) gives call i of the Explore round the key
+`fold_in(k_explore, i)` and call i of refinement round r `fold_in(fold_in(k_refine, r), i)`, so candidate i's
+draws depend on neither Par nor p_max, and round r's on neither Ser nor s_max (common random numbers: Par 3
+shares its first candidate with Par 1, Ser 3 its first refinement with Ser 2). "legacy" keeps the derivation
+of the results made before it, `split(k_explore, p_max)` and `split(split(k_refine, s_max - 1)[r - 1], p_max)`
+(which, with JAX's default partitionable threefry, happens to be prefix-stable too: `split(k, n)[i]` equals
+`fold_in(k, i)` there; it is not with `jax_threefry_partitionable=False`).
 """
 
 from __future__ import annotations
@@ -16,6 +24,8 @@ import numpy as np
 from flax import struct
 
 from ttsjax.policy import scoring
+
+STREAMS = ("crn", "legacy")     # PipelineConfig.streams / EvalConfig.streams (module docstring)
 
 
 @struct.dataclass
@@ -35,11 +45,26 @@ class PipelineConfig:
     s_max: int = 2
     safety: str = "paper"
     goal_mode: str = "oracle"
+    streams: str = "crn"
 
     def __post_init__(self):
         if self.p_max < 1 or self.s_max < 1:
             raise ValueError(f"p_max and s_max must be >= 1, got {self.p_max}, {self.s_max}")
         scoring.check_modes(self.safety, self.goal_mode)
+        check_streams(self.streams)
+
+
+def check_streams(streams: str) -> None:
+    """ValueError naming the valid values unless `streams` is one of STREAMS."""
+    if streams not in STREAMS:
+        raise ValueError(f"unknown streams {streams!r}; valid: {STREAMS}")
+
+
+def call_keys(key, n: int, streams: str):
+    """(n, 2) keys of n parallel calls: call i's is `fold_in(key, i)` ("crn"), or `split(key, n)[i]` ("legacy")."""
+    if streams == "legacy":
+        return jax.random.split(key, n)
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n, dtype=jnp.uint32))
 
 
 @struct.dataclass
@@ -67,22 +92,25 @@ def explore_refine_select(key, obs, info, goal, proposer, proposer_params, score
     valid = jnp.arange(p_max) < par
     k_explore, k_refine = jax.random.split(key)
     first, tok0 = jax.vmap(lambda k: proposer.propose(k, obs, info, proposer_params))(
-        jax.random.split(k_explore, p_max))
+        call_keys(k_explore, p_max, config.streams))
     tokens = jnp.sum(jnp.where(valid, tok0, 0))
 
     def round_step(carry, xs):
         cand, tokens = carry
         r, k = xs
         new, tok = jax.vmap(lambda kk, c: proposer.refine(kk, obs, info, proposer_params, c, r))(
-            jax.random.split(k, p_max), cand)
+            call_keys(k, p_max, config.streams), cand)
         active = r < ser
         cand = jnp.where(active, new, cand)
         tokens = tokens + jnp.sum(jnp.where(valid & active, tok, 0))
         return (cand, tokens), cand
 
     rounds = jnp.arange(1, s_max)
-    (final, tokens), later = jax.lax.scan(round_step, (first, tokens),
-                                          (rounds, jax.random.split(k_refine, max(s_max - 1, 1))[: s_max - 1]))
+    if config.streams == "legacy":
+        round_keys = jax.random.split(k_refine, max(s_max - 1, 1))[: s_max - 1]
+    else:                                   # round r's key from r alone, not from s_max
+        round_keys = jax.vmap(lambda r: jax.random.fold_in(k_refine, r))(rounds.astype(jnp.uint32))
+    (final, tokens), later = jax.lax.scan(round_step, (first, tokens), (rounds, round_keys))
     candidates = jnp.concatenate([first[None], later], axis=0)
     sel = scoring.select(final, obs.position, goal, obs.depth, valid=valid, weights=score_params.weights,
                          alpha=score_params.alpha, roi=score_params.roi, safety=config.safety,
