@@ -355,6 +355,8 @@ class RunWriter:
         if has_results and resume:
             stored = json.loads(cfg_path.read_text())
             stored.pop("format", None)
+            if isinstance(stored.get("eval"), dict):   # written before EvalConfig.streams: the legacy derivation
+                stored["eval"].setdefault("streams", "legacy")
             diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(
