@@ -1,5 +1,6 @@
 """`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
-`ttsjax rescore` and `ttsjax scene ...` (look at the world).
+`ttsjax rescore`, `ttsjax compare` (paired differences of runs on the same episodes) and `ttsjax scene ...`
+(look at the world).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
 surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
@@ -11,6 +12,7 @@ import argparse
 import sys
 
 from ttsjax.cli.common import Parser, run_command
+from ttsjax.cli.compare import add_compare_parser
 from ttsjax.cli.rescore import add_rescore_parser
 from ttsjax.cli.run import add_run_parser
 from ttsjax.cli.sweep import add_sweep_parser
@@ -22,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_parser(sub)
     add_rescore_parser(sub)
     add_sweep_parser(sub)
+    add_compare_parser(sub)
     from ttsjax.cli import scene as scene_cli
 
     scene_cli.add_scene_commands(sub)
