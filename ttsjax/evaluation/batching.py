@@ -1,6 +1,7 @@
 """Continuous batching for `Evaluator.run_many`, with the host out of the compiled step's way.
 
-`batch_slots` flies a queue of items (episode position, configuration index, random-stream index) through
+`batch_slots` flies a queue of items (episode position, configuration index, random-stream index: read by
+`env.init` under `streams="legacy"` only; "crn" keys an episode by its id, `EpisodeArrays.stream`) through
 `batch_size` slots: a slot whose episode ends takes the next item, in queue order, the lowest slot first (the
 baseline loop's order, so episodes end and are reported in the same order). Per decision the host does:
   1. wait for decision t and fetch, in one transfer, its `StepLog` and a slice of the loop state (every

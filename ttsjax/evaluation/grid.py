@@ -153,7 +153,8 @@ class ScoreGrid:
             indices: Sequence[int] | None = None,
             progress: Callable[[int, int, int], None] | None = None) -> GridResult:
         """Evaluate configurations c = (weights[c], alpha[c]) (C of them; everything else from `base`) on
-        `episodes`. `indices` (default 0..n-1) seed the episodes' random streams as in `Evaluator.run`, so
+        `episodes`. `indices` (default 0..n-1) seed the episodes' random streams as in `Evaluator.run` (under
+        `streams="legacy"`; "crn" keys an episode by its id), so
         configuration c's records are those of `Evaluator.run(episodes, base with c's score)` (up to float
         rounding, see the module docstring).
         `progress(node decisions so far, open nodes, finished (configuration, episode) pairs)`."""

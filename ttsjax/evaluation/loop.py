@@ -162,8 +162,9 @@ class Evaluator:
             on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
         """Fly episodes through `batch_size` slots; a slot whose episode ends takes the next one (continuous
         batching), so a long episode never holds a whole batch. Yields (EpisodeRecords, decisions table)
-        every `flush_every` (default batch_size) finished episodes and at the end. `indices` (default
-        0..n-1) seed each episode's random stream, so results do not depend on batching or resuming."""
+        every `flush_every` (default batch_size) finished episodes and at the end. An episode's random stream is
+        keyed by its id (`streams="crn"`), or by its entry of `indices` (default 0..n-1) under "legacy", so
+        results do not depend on batching or resuming."""
         indices = list(range(len(episodes))) if indices is None else list(indices)
         items = [(k, 0, i) for k, i in enumerate(indices)]
         for _, records, table in self.run_many(episodes, [params], items, seed, on_decision, flush_every):
@@ -172,9 +173,9 @@ class Evaluator:
     def run_many(self, episodes: Sequence[Episode], params: Sequence[EvalParams], items=None, seed: int = 0,
                  on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
         """Many configurations in one compiled program: `items` is a sequence of (episode position, config
-        index into `params`, random-stream index); the default is every configuration on every episode,
-        configuration-major, the stream index being the episode position (common random numbers: every
-        configuration sees the same draws). Slots are filled from `items` in order, and each slot runs its
+        index into `params`, random-stream index: used under `streams="legacy"` only, "crn" keys an episode by
+        its id); the default is every configuration on every episode, configuration-major, the stream index
+        being the episode position (common random numbers either way: every configuration sees the same draws). Slots are filled from `items` in order, and each slot runs its
         own configuration (per-slot parameters). Yields (config index, EpisodeRecords, decisions table) for
         the items finished since the last yield, every `flush_every` (default batch_size) items. The host side
         (staging, one jitted refill per decision, the tail under `EvalConfig.tail`) is
