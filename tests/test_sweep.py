@@ -219,13 +219,14 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_work(tmp_path, mo
     grid, uninterrupted = full
     out = tmp_path / "out"
     append = R.RunWriter.append
-    seen = {"c001": 0}
+    seen = {"c001": 0, "written": 0}
 
     def interrupting_append(self, records, table):
         if self.out_dir.name.startswith("c001"):
             seen["c001"] += 1
-            if seen["c001"] == 2:   # c000 finished, c001 has written its first episode, g1 has not started
+            if seen["c001"] == 2:   # c000 finished, c001 has written its first part, g1 has not started
                 raise KeyboardInterrupt
+            seen["written"] += len(records)   # the episodes that ended at c001's first ending decision
         return append(self, records, table)
 
     monkeypatch.setattr(R.RunWriter, "append", interrupting_append)
@@ -234,7 +235,8 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_work(tmp_path, mo
     monkeypatch.setattr(R.RunWriter, "append", append)
     assert not json.loads((out / "sweep.json").read_text())["complete"]
     names = ["c000_par1_safety-paper_alpha10", "c001_par2_safety-paper_alpha10"]
-    assert [len(S.done_ids(out / c)) for c in names] == [4, 1]
+    k = seen["written"]
+    assert 1 <= k < 4 and [len(S.done_ids(out / c)) for c in names] == [4, k]
     assert not (out / "c002_par2_safety-corridor_alpha5").exists()
     queued = []
     run_many = EV.Evaluator.run_many
@@ -245,10 +247,10 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_work(tmp_path, mo
 
     monkeypatch.setattr(EV.Evaluator, "run_many", counting)
     plan = S.describe(S.plan(S.load_sweep(grid), out))
-    assert [line.split()[-1] for line in plan.splitlines()[2:5]] == ["done", "1", "new"]   # "partial 1"
+    assert [line.split()[-1] for line in plan.splitlines()[2:5]] == ["done", str(k), "new"]   # "partial k"
     resumed = S.run_sweep(grid, out, evaluators=evaluators)
-    # g0 (2 configurations on the batch axis) queues only c001's 3 missing episodes; g1 its 4
-    assert queued == [(2, 3), (1, 4)]
+    # g0 (2 configurations on the batch axis) queues only c001's 4 - k missing episodes; g1 its 4
+    assert queued == [(2, 4 - k), (1, 4)]
     assert resumed["metrics"] == uninterrupted["metrics"]
     assert (out / "summary.csv").read_text() == (uninterrupted["out"] / "summary.csv").read_text()
     assert S.run_sweep(grid, out, evaluators=evaluators)["groups"] == [] and len(queued) == 2
