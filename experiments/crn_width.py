@@ -38,6 +38,15 @@ def compare_command(a, first: Path, second: Path) -> list[str]:
             "--bootstrap", str(a.bootstrap), "--seed", "0"]
 
 
+def discordant(first: Path, second: Path) -> dict:
+    """Episodes that succeed in one run only (n01: only the second, n10: only the first), matched by id."""
+    import pyarrow.parquet as pq
+
+    a, b = ({r["episode_id"]: r["success"] for r in pq.read_table(f / "episodes.parquet").select(
+        ["episode_id", "success"]).to_pylist()} for f in (first, second))
+    return {"n01": sum(not a[i] and b[i] for i in a), "n10": sum(a[i] and not b[i] for i in a)}
+
+
 def shown(command: list[str]) -> str:
     """A command as a user types it (`ttsjax ...`, paths relative to the repository)."""
     return " ".join(["ttsjax"] + [str(Path(c).relative_to(ROOT)) if c.startswith(str(ROOT)) else c
@@ -59,7 +68,10 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in a.seeds.split(",")]
     if len(seeds) < 2:
         ap.error("--seeds needs at least two seeds (the independent pairs use another seed)")
-    runs, commands, seconds = Path(a.runs), {}, {}
+    out_dir = Path(a.out)
+    previous = out_dir / "config.json"         # a rerun on kept run folders keeps their timings
+    seconds = json.loads(previous.read_text()).get("run_seconds", {}) if previous.exists() else {}
+    runs, commands = Path(a.runs), {}
     folders = {(name, s): runs / f"{name}_seed{s}" for name in CONFIGS for s in seeds}
     for (name, s), folder in folders.items():
         command = run_command(a, *CONFIGS[name], s, folder)
@@ -78,13 +90,13 @@ def main(argv=None) -> int:
             m = out["comparisons"][0]["metrics"]
             rows[kind].append({
                 "single_seed": s, "ers_seed": other, "n": out["n"], "command": shown(command),
+                "SR_discordant": discordant(first, second),
                 **{k: {**m[k], "width": m[k]["ci"][1] - m[k]["ci"][0]} for k in METRICS}})
     mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
     summary = {kind: {f"{k}_mean_width": mean([r[k]["width"] for r in rows[kind]]) for k in METRICS}
                for kind in rows}
     summary["SR_width_ratio_crn_over_independent"] = (summary["crn"]["SR_mean_width"]
                                                       / summary["independent"]["SR_mean_width"])
-    out_dir = Path(a.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = {"script": "experiments/crn_width.py", "argv": sys.argv[1:] if argv is None else list(argv),
               "split": a.split, "episodes": a.episodes, "protocol": "baseline", "streams": "crn",
@@ -100,13 +112,15 @@ def main(argv=None) -> int:
           "**crn**: both runs with the same seed (shared random draws); **independent**: the ERS run with "
           "another seed.",
           "",
-          "| pairing | single seed | ERS seed | ΔSR (points) | 95 % interval | width | McNemar p | ΔOSR | width |",
-          "|---|---|---|---|---|---|---|---|---|"]
+          "| pairing | single seed | ERS seed | ΔSR (points) | 95 % interval | width | McNemar p | "
+          "SR in one run only (single, ERS) | ΔOSR | width |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for kind in rows:
         for r in rows[kind]:
             sr, osr = r["SR"], r["OSR"]
             md.append(f"| {kind} | {r['single_seed']} | {r['ers_seed']} | {sr['diff']:+.1f} | "
                       f"[{sr['ci'][0]:+.1f}, {sr['ci'][1]:+.1f}] | {sr['width']:.1f} | {sr['p']:.3g} | "
+                      f"{r['SR_discordant']['n10']}, {r['SR_discordant']['n01']} | "
                       f"{osr['diff']:+.1f} | {osr['width']:.1f} |")
     md += ["",
            f"Mean width of the ΔSR interval: **{summary['crn']['SR_mean_width']:.1f} points with common random "
