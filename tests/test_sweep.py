@@ -141,6 +141,17 @@ INVALID = [
     ("name = 'a b'\n", "name must be"),
     ("[fixed]\npar = 3\npar = 4\n", "cannot parse as TOML"),
     ("[fixed\n", "cannot parse as TOML"),
+    # detector.<field>: the DetectorParams knobs, ranges from their metadata (as `--detector-param`)
+    ("[fixed]\ndetector.px50 = -1.0\n", "fixed.detector.px50: detector.px50 must be positive, got -1.0"),
+    ("[grid]\ndetector.max_box_w = [0.5, 1.5]\n",
+     "grid.detector.max_box_w[1]: detector.max_box_w must be in (0, 1], got 1.5"),
+    ("[fixed]\ndetector.vis_power = nan\n", "fixed.detector.vis_power: expected a finite number, got nan"),
+    ("[fixed]\ndetector.px50 = 'big'\n", "fixed.detector.px50: expected a finite number, got 'big' (a string)"),
+    ("[fixed]\ndetector.px_scal = 0.4\n", "unknown key 'detector.px_scal'; did you mean detector.px_scale?"),
+    ("[fixed]\ndetector.xyz = 1.0\n", "unknown key 'detector.xyz'; DetectorParams fields: px50, px_scale, "),
+    ("[fixed]\ndetector.detect_prob = 0.5\n", "unknown key 'detector.detect_prob'; did you mean detect_prob?"),
+    ("[fixed]\nprotocol = 'legacy'\n[grid]\ndetector.px50 = [8.0, 32.0]\n",
+     "detector.px50: knobs of the baseline stop detector; they need detector='baseline'"),
 ]
 
 
@@ -306,6 +317,27 @@ def test_the_cli_runs_resumes_and_dry_runs(tmp_path, capsys, monkeypatch, full):
     assert cli.main(["sweep", str(changed), "--out", str(out), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert json.loads((out / "sweep.json").read_text())["complete"]
+
+
+DETECTOR_ERRORS = [
+    ("[grid]\ndetector.px50 = [16.0, 0.0]\n", "grid.detector.px50[1]: detector.px50 must be positive, got 0.0"),
+    ("[fixed]\ndetector.max_box_h = 2.0\n", "fixed.detector.max_box_h: detector.max_box_h must be in (0, 1], got 2.0"),
+    ("[fixed]\ndetector.sim_power = nan\n", "fixed.detector.sim_power: expected a finite number, got nan (a number)"),
+    ("[fixed]\ndetector.sim_power = true\n",
+     "fixed.detector.sim_power: expected a finite number, got True (a boolean)"),
+    ("[fixed]\ndetector.xyz = 1.0\n", "fixed: unknown key 'detector.xyz'; DetectorParams fields: px50, px_scale, "
+     "vis_power, sim_power, resolution, max_box_w, max_box_h"),
+]
+
+
+@pytest.mark.parametrize("text,message", DETECTOR_ERRORS, ids=[m.split(":")[-1] for _, m in DETECTOR_ERRORS])
+def test_a_bad_detector_key_is_one_error_line_and_nothing_is_written(tmp_path, capsys, monkeypatch, text, message):
+    monkeypatch.setattr(EV.Evaluator, "run_many", lambda *a, **k: pytest.fail("an invalid grid ran"))
+    grid = write(tmp_path, FIXED + text if text.startswith("[grid]") else text)
+    assert cli.main(["sweep", str(grid), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"ttsjax: error: {grid}: invalid grid: {message}\n" and not captured.out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.toml"]
 
 
 def test_a_folder_that_is_not_a_sweep_is_refused_before_anything_is_written(tmp_path, capsys):

@@ -1,16 +1,21 @@
-"""Sweep keys that change the surrogate (`reflection`, `surrogate.<field>`) and `--overwrite`, in closed loop:
-each configuration equals a run whose parameters were set by hand, and the knob has the effect it names."""
+"""Sweep keys that change the surrogate (`reflection`, `surrogate.<field>`) or the stop detector
+(`detector.<field>`) and `--overwrite`, in closed loop: each configuration equals a run whose parameters were
+set by hand, and the knob has the effect it names."""
 
+import dataclasses
 import json
+import math
 
 import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 from test_sweep import FIXED as SWEEP_FIXED
 
 from ttsjax import cli
 from ttsjax import sweep as S
 from ttsjax.evaluation import loop as EV
+from ttsjax.evaluation import runspec
 from ttsjax.policy import proposers as P
 from ttsjax.world import episodes
 
@@ -116,3 +121,44 @@ def test_a_host_vlm_group_runs_alone_against_the_server_and_equals_its_run(tmp_p
     for col in ("episode_id", "success", "termination", "decisions", "tokens", "waypoints"):
         assert got[col].to_pylist() == want[col].to_pylist(), col
     assert json.loads((result["out"] / host_name / "metrics.json").read_text())["vlm"]["calls"] > 0
+
+
+def _target_ahead(ep, distance=10.0):
+    """The episode with its target moved onto the ground `distance` m ahead of the start (in the front view)."""
+    ahead = np.array([math.cos(ep.start_yaw), math.sin(ep.start_yaw)])
+    pos = np.array([*(np.asarray(ep.start_pos)[:2] + distance * ahead), 0.0])
+    return dataclasses.replace(ep, target=dataclasses.replace(ep.target, pos=pos))
+
+
+def test_detector_knobs_reach_each_slot_and_act(tmp_path, monkeypatch):
+    """`detector.<field>` keys are traced: a grid over one is a batch axis of one program, each configuration's
+    DetectorParams is its own (equal to a run with them set by hand), config.json records them. Hand-built
+    episodes (the target 10 m ahead of the start): with the default px50 the detector stops at the target; with
+    px50 = 10^6 px every box's size factor is ~0, so nothing ever stops."""
+    load_split = episodes.load_split
+    monkeypatch.setattr(episodes, "load_split", lambda name: [_target_ahead(e) for e in load_split(name)])
+    grid = tmp_path / "grid.toml"
+    grid.write_text(FIXED + "\n[grid]\ndetector.px50 = [16.0, 1.0e6]\n\n[[include]]\n\"detector.max_box_w\" = 0.5\n")
+    evaluators = {}
+    result = S.run_sweep(grid, tmp_path / "out", evaluators=evaluators)
+    configs = result["sweep"].configs
+    assert [c.settings["detector.px50"] for c in configs] == [16.0, 1.0e6, 16.0]
+    # the knob only the include sets is stated, at its default, by the other configurations
+    assert [c.settings["detector.max_box_w"] for c in configs] == [0.6, 0.6, 0.5]
+    assert [g["configurations"] for g in result["groups"]] == [[c.name for c in configs]]   # one run_many call
+    (ev,) = evaluators.values()
+    eps = episodes.load_split("ci_ts")[:4]
+    base = ev.default_params(2, 2)
+    for c in configs:
+        folder = result["out"] / c.name
+        stored = json.loads((folder / "config.json").read_text())
+        assert stored["settings"]["detector.px50"] == c.settings["detector.px50"]
+        knobs = {k: c.settings[f"detector.{k}"] for k in ("px50", "max_box_w")}
+        assert stored["detector_params"] == pytest.approx({**runspec.params_dict(base.detector), **knobs})
+        params = base.replace(detector=base.detector.replace(**{k: jnp.float32(v) for k, v in knobs.items()}))
+        _, ref, _ = EV.evaluate(eps, ev.config, params, evaluator=ev, out_dir=tmp_path / f"ref_{c.name}")
+        assert json.loads((folder / "metrics.json").read_text())["all"] == ref["all"], c.name
+        assert _decisions(folder).equals(_decisions(tmp_path / f"ref_{c.name}")), c.name
+    default, blind, _ = (pq.read_table(result["out"] / c.name / "episodes.parquet").to_pylist() for c in configs)
+    assert any(e["termination"] == "success_stop" for e in default)
+    assert all(e["stop_index"] == -1 for e in blind) and not any(_decisions(result["out"] / configs[1].name)["stop"])

@@ -11,7 +11,8 @@ configurations that differ in one are in different groups. `seed` is a *run* key
 seed): a group each, the compiled program shared. A *host* key (`vlm`, `model`, ...) selects a host proposer:
 such a configuration runs alone. `split` and `episodes` choose the episodes (items of the call). Everything else
 is *traced* (an `EvalParams` field or what sets one: par, ser, weights, alpha, roi, reflection, max_speed,
-false_stop_prob, detect_prob, `surrogate.<field>`): a batch axis of one compiled program.
+false_stop_prob, detect_prob, `surrogate.<field>`, `detector.<field>`): a batch axis of one compiled
+program.
 
   spec.py     grid files, the keys a grid may set, coercion, expansion, validation
   errors.py   SweepError, GridError (every problem of a grid file), SweepMismatchError
@@ -33,6 +34,7 @@ from ttsjax.sweep.spec import (
     Configuration,
     Sweep,
     config_name,
+    detector_fields,
     expand,
     load_sweep,
     read_grid_file,
@@ -44,7 +46,7 @@ from ttsjax.sweep.summary import SUMMARY_METRICS, format_summary, summary_rows, 
 
 __all__ = [
     "RESUME_IGNORED", "SUMMARY_METRICS", "SWEEP_LEVEL", "TOP_LEVEL", "Configuration", "GridError", "Group", "Sweep",
-    "SweepError", "SweepMismatchError", "SweepProgress", "config_name", "default_out", "describe", "done_ids",
-    "expand", "format_summary", "load_sweep", "make_groups", "plan", "read_grid_file", "role_of", "run_options",
-    "run_sweep", "summary_rows", "surrogate_fields", "write_summary",
+    "SweepError", "SweepMismatchError", "SweepProgress", "config_name", "default_out", "describe", "detector_fields",
+    "done_ids", "expand", "format_summary", "load_sweep", "make_groups", "plan", "read_grid_file", "role_of",
+    "run_options", "run_sweep", "summary_rows", "surrogate_fields", "write_summary",
 ]

@@ -37,7 +37,7 @@ MAX_CONFIGURATIONS = 10_000
 @functools.lru_cache(maxsize=1)
 def run_options() -> dict[str, Option]:
     """Every key a grid may set: the `RunOptions` fields but the sweep-level ones (`ttsjax run`'s options,
-    then p_max and s_max). `surrogate.<field>` keys are handled apart (`surrogate_fields`)."""
+    then p_max and s_max). `surrogate.<field>` and `detector.<field>` keys are handled apart (`knob_ranges`)."""
     return {k: o for k, o in OPTIONS.items() if o.role != "sweep"}
 
 
@@ -60,19 +60,60 @@ def surrogate_default(key: str) -> float:
     return float(getattr(proposers.SurrogateParams(), key[len("surrogate."):]))
 
 
+@functools.lru_cache(maxsize=1)
+def detector_ranges() -> dict[str, dict]:
+    """{field: valid range} of the `detector.<field>` keys (metadata of the `DetectorParams` fields: the knobs
+    of the "baseline" stop detector, the ones `ttsjax run --detector-param NAME=VALUE` sets)."""
+    from ttsjax.sim.detector import detector_knob_ranges
+
+    return detector_knob_ranges()
+
+
+def detector_fields() -> tuple[str, ...]:
+    return tuple(detector_ranges())
+
+
+# `<family>.<field>` keys: the traced knobs of a parameter dataclass, each with its valid range (field metadata)
+KNOB_FAMILIES = {"surrogate": ("SurrogateParams", surrogate_ranges), "detector": ("DetectorParams", detector_ranges)}
+
+
+def knob_family(key) -> str | None:
+    """"surrogate" / "detector" for a `surrogate.<...>` / `detector.<...>` key (a known field or not), else None."""
+    if isinstance(key, str) and "." in key and key.split(".", 1)[0] in KNOB_FAMILIES:
+        return key.split(".", 1)[0]
+    return None
+
+
+def knob_ranges(family: str) -> dict[str, dict]:
+    return KNOB_FAMILIES[family][1]()
+
+
+def knob_default(key: str) -> float:
+    """The `SurrogateParams` / `DetectorParams` default of a `surrogate.<field>` / `detector.<field>` key."""
+    if knob_family(key) == "detector":
+        from ttsjax.sim.detector import DetectorParams
+
+        return float(getattr(DetectorParams(), key[len("detector."):]))
+    return surrogate_default(key)
+
+
 def role_of(key: str) -> str:
-    if key.startswith("surrogate."):
+    if knob_family(key):
         return "traced"
     return run_options()[key].role
 
 
 def _suggest(key: str) -> str:
-    if key.startswith("surrogate."):
-        near = difflib.get_close_matches(key[len("surrogate."):], surrogate_fields(), n=1)
+    family = knob_family(key)
+    if family:
+        field, fields = key[len(family) + 1:], tuple(knob_ranges(family))
+        near = difflib.get_close_matches(field, fields, n=1)
         if near:
-            return f"; did you mean surrogate.{near[0]}?"
-        return f"; SurrogateParams fields: {', '.join(surrogate_fields())}"
-    candidates = list(run_options()) + [f"surrogate.{f}" for f in surrogate_fields()]
+            return f"; did you mean {family}.{near[0]}?"
+        if field in run_options():      # detector.detect_prob: an option of its own
+            return f"; did you mean {field}?"
+        return f"; {KNOB_FAMILIES[family][0]} fields: {', '.join(fields)}"
+    candidates = list(run_options()) + [f"{f}.{k}" for f in KNOB_FAMILIES for k in knob_ranges(f)]
     near = difflib.get_close_matches(key.replace("-", "_"), candidates, n=1, cutoff=0.6)
     return f"; did you mean {near[0]}?" if near else ""
 
@@ -84,7 +125,8 @@ def _key_problem(key) -> str | None:
         return f"{key} is an option of the sweep itself, not of a configuration (give it on the command line)"
     if key in run_options():
         return None
-    if key.startswith("surrogate.") and key[len("surrogate."):] in surrogate_fields():
+    family = knob_family(key)
+    if family and key[len(family) + 1:] in knob_ranges(family):
         return None
     return f"unknown key {key!r}{_suggest(key)}"
 
@@ -100,10 +142,11 @@ def _type_name(v) -> str:
 
 def _coerce(key: str, v):
     """(value in canonical form, None) or (None, what is wrong)."""
-    if key.startswith("surrogate."):
+    family = knob_family(key)
+    if family:
         if not _number(v) or not math.isfinite(v):
             return None, f"expected a finite number, got {v!r} ({_type_name(v)})"
-        problem = range_problem(float(v), key, **surrogate_ranges()[key[len("surrogate."):]])
+        problem = range_problem(float(v), key, **knob_ranges(family)[key[len(family) + 1:]])
         return (None, problem) if problem else (float(v), None)
     opt = run_options()[key]
     if v is None:
@@ -202,10 +245,14 @@ class Configuration:
     stored_max: tuple | None = None
 
     def args(self, **extra) -> argparse.Namespace:
-        """The settings as a `ttsjax run` argument namespace (what the shared builders take)."""
-        plain = {k: v for k, v in self.settings.items() if not k.startswith("surrogate.")}
-        knobs = {k[len("surrogate."):]: v for k, v in self.settings.items() if k.startswith("surrogate.")}
-        return argparse.Namespace(**plain, surrogate=knobs, out=None, resume=True, overwrite=False, quiet=True, **extra)
+        """The settings as a `ttsjax run` argument namespace (what the shared builders take): `surrogate.<field>`
+        keys as `surrogate` {field: value}, `detector.<field>` keys as `ttsjax run`'s `--detector-param`
+        NAME=VALUE strings (repr: the float reads back exactly)."""
+        plain = {k: v for k, v in self.settings.items() if not knob_family(k)}
+        knobs = {k[len("surrogate."):]: v for k, v in self.settings.items() if knob_family(k) == "surrogate"}
+        detector = [f"{k[len('detector.'):]}={v!r}" for k, v in self.settings.items() if knob_family(k) == "detector"]
+        return argparse.Namespace(**plain, surrogate=knobs, detector_param=detector, out=None, resume=True,
+                                  overwrite=False, quiet=True, **extra)
 
 
 @dataclasses.dataclass
@@ -246,11 +293,12 @@ def _section(raw, name, problems, want_list=False):
 
 
 def _flat(entries) -> dict:
-    """TOML reads `surrogate.p_correct = 0.4` as a table {"surrogate": {"p_correct": 0.4}}: flatten it."""
+    """TOML reads `surrogate.p_correct = 0.4` as a table {"surrogate": {"p_correct": 0.4}}: flatten it (and
+    `detector.px50 = 24`; `detector = "baseline"`, a string, stays the `detector` option)."""
     flat = {}
     for key, value in (entries if isinstance(entries, dict) else {}).items():
-        nested = key == "surrogate" and isinstance(value, dict)
-        flat.update({f"surrogate.{k}": v for k, v in value.items()} if nested else {key: value})
+        nested = key in KNOB_FAMILIES and isinstance(value, dict)
+        flat.update({f"{key}.{k}": v for k, v in value.items()} if nested else {key: value})
     return flat
 
 
@@ -320,7 +368,7 @@ def _combination_problems(settings: dict) -> list[str]:
     for key, top in (("par", "p_max"), ("ser", "s_max")):
         if settings[top] is not None and settings[key] > settings[top]:
             out.append(f"{key}={settings[key]} exceeds {top}={settings[top]}")
-    knobs = [k for k in settings if k.startswith("surrogate.")]
+    knobs = [k for k in settings if knob_family(k) == "surrogate"]
     host = settings.get("vlm") is not None
     if settings["reflection"] == "neutral" and (settings["proposer"] != "surrogate" or host):
         out.append("reflection='neutral' is a regime of the surrogate VLM; it needs proposer='surrogate' and no vlm")
@@ -333,6 +381,17 @@ def _combination_problems(settings: dict) -> list[str]:
         if clash:
             out.append(f"reflection='neutral' sets {', '.join(sorted(P.REFLECTION_NEUTRAL))}; "
                        f"{', '.join(clash)} contradicts it (set one or the other)")
+    detector_knobs = [k for k in settings if knob_family(k) == "detector"]
+    if detector_knobs:
+        from ttsjax.evaluation import protocol
+
+        try:
+            detector = protocol.config_overrides(settings["protocol"], {"detector": settings["detector"]})["detector"]
+        except ValueError:
+            detector = None        # an unknown protocol: reported by the value checks
+        if detector is not None and detector != "baseline":
+            out.append(f"{', '.join(detector_knobs)}: knobs of the baseline stop detector; they need "
+                       f"detector='baseline' (this configuration's detector is {detector!r})")
     if not host:
         defaults = _defaults()
         unused = [k for k in settings if role_of(k) == "host" and settings[k] != defaults[k]]
@@ -418,9 +477,9 @@ def expand(raw: dict, source=None, max_configurations: int = MAX_CONFIGURATIONS
     varied = list(grid)
     for inc in includes:
         varied += [k for k in inc if k not in varied]
-    # a surrogate knob set only by some configurations takes its default in the others, so that every
-    # configuration states its value (summary columns, duplicate detection)
-    base.update({k: surrogate_default(k) for k in varied if k.startswith("surrogate.") and k not in base})
+    # a surrogate or detector knob set only by some configurations takes its default in the others, so that
+    # every configuration states its value (summary columns, duplicate detection)
+    base.update({k: knob_default(k) for k in varied if knob_family(k) and k not in base})
     entries: list[tuple[str, dict]] = []
     if grid or not includes:
         keys = list(grid)
