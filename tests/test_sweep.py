@@ -365,3 +365,23 @@ def test_a_configuration_folder_holding_other_files_is_refused(tmp_path, full):
     (folder / "decisions.parquet").write_text("stray")
     with pytest.raises(S.SweepMismatchError, match="decisions.parquet is not a run's file"):
         S.plan(S.load_sweep(grid), out)
+
+
+@pytest.mark.parametrize("varied, name", [
+    ({"surrogate.anchor": 1e6}, "c003_anchor1e06"), ({"detector.px50": 1e-6}, "c003_px501e-06"),
+    ({"alpha": 2.5, "safety": "corridor"}, "c003_alpha2.5_safety-corridor")])
+def test_configuration_folder_names_keep_the_sign_of_an_exponent(varied, name):
+    assert S.config_name(3, varied) == name     # "1e+06" once became "1e-06" through the sanitising
+
+
+def test_a_closed_standard_output_ends_the_command_quietly(tmp_path):
+    """`ttsjax sweep GRID --dry-run | head`: the reader goes away before the plan is printed; no traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    grid = Path(__file__).resolve().parents[1] / "experiments" / "grids" / "example.toml"
+    p = subprocess.Popen([sys.executable, "-m", "ttsjax.cli", "sweep", str(grid), "--dry-run", "--out",
+                          str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()                                   # before the child has imported anything
+    err = p.stderr.read().decode()
+    assert p.wait() == 1 and "Traceback" not in err and "BrokenPipe" not in err, err

@@ -34,6 +34,10 @@ def run_command(func, args) -> int:
         return int(func(args) or 0)
     except USER_ERRORS as e:
         return user_error(e)
+    except BrokenPipeError:   # `ttsjax ... | head`: the reader closed standard output (the VLM client handles its
+        # own sockets' errors), so stop quietly, as a pipeline expects; devnull so the exit-time flush is quiet too
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 class Parser(argparse.ArgumentParser):

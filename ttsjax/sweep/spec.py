@@ -526,7 +526,8 @@ def config_name(index: int, varied: dict, width: int = 3) -> str:
     parts = []
     for key, v in varied.items():
         k = key.split(".")[-1]
-        s = f"{k}{fmt_value(v)}" if _number(v) else f"{k}-{fmt_value(v).replace(',', '-')}"
+        # a number's exponent sign: 1e+06 -> 1e06 (the sanitising below would turn "+" into "-": 1e-06)
+        s = f"{k}{fmt_value(v).replace('e+', 'e')}" if _number(v) else f"{k}-{fmt_value(v).replace(',', '-')}"
         parts.append(re.sub(r"[^A-Za-z0-9._-]+", "-", s))
     slug = "_".join(parts)[:96].rstrip("-_.")
     return f"c{index:0{width}d}" + (f"_{slug}" if slug else "")
