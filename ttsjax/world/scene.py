@@ -140,42 +140,52 @@ class Geoms:
         return r
 
     def validate(self, where: str = "geoms") -> None:
+        """Raise SceneFormatError with the first of `problems(where)`."""
+        problems = self.problems(where)
+        if problems:
+            raise SceneFormatError(problems[0])
+
+    def problems(self, where: str = "geoms", index=None) -> list[str]:
+        """Every problem of the arrays: shapes, finiteness, magnitudes, colours, types, sizes, quaternions,
+        categories; one message per geom and check, naming `where[i]` and the field (`index[i]`: the number
+        shown for geom i, e.g. its position in a file where some geoms did not parse)."""
         g = len(self)
+        label = (lambda i: int(i)) if index is None else (lambda i: int(index[i]))
         for name, shape in (("pos", (g, 3)), ("quat", (g, 4)), ("size", (g, 3)), ("rgba", (g, 4)),
                             ("category", (g,)), ("type", (g,))):
             arr = getattr(self, name)
             if arr.shape != shape:
-                raise SceneFormatError(f"{where}: field '{name}' has shape {arr.shape}, expected {shape}")
-            if not np.all(np.isfinite(arr)):
-                i = int(np.argwhere(~np.isfinite(arr).reshape(g, -1).all(-1))[0, 0])
-                raise SceneFormatError(f"{where}[{i}]: field '{name}' is not finite")
-        for name in ("pos", "size"):
-            far = np.abs(getattr(self, name)) > MAX_COORDINATE
-            if far.any():
-                i = int(np.argmax(far.any(-1)))
-                raise SceneFormatError(f"{where}[{i}]: field '{name}' = {getattr(self, name)[i].tolist()} exceeds "
-                                       f"{MAX_COORDINATE:g} m")
-        off = (self.rgba < 0) | (self.rgba > 1)
-        if off.any():
-            i = int(np.argmax(off.any(-1)))
-            raise SceneFormatError(f"{where}[{i}]: field 'rgba' = {self.rgba[i].tolist()} must be in 0..1")
-        bad = ~np.isin(self.type, list(GEOM_NAMES))
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise SceneFormatError(f"{where}[{i}]: field 'type' = {self.type[i]} is not one of {sorted(GEOM_NAMES)}")
+                return [f"{where}: field '{name}' has shape {arr.shape}, expected {shape}"]
+        out: list[tuple[int, int, str]] = []          # (geom, check, message)
+
+        def add(check, bad, message):
+            for i in np.flatnonzero(bad):
+                out.append((int(i), check, f"{where}[{label(i)}]: " + message(int(i))))
+
+        finite = {name: np.isfinite(getattr(self, name)).reshape(g, -1).all(-1) if g else np.zeros(0, bool)
+                  for name in ("pos", "quat", "size", "rgba", "category", "type")}
+        for check, name in enumerate(("pos", "quat", "size", "rgba", "category", "type")):
+            add(check, ~finite[name], lambda i, name=name: f"field '{name}' is not finite")
+        ok = np.logical_and.reduce(list(finite.values())) if g else np.zeros(0, bool)
+        for check, name in ((6, "pos"), (7, "size")):
+            arr = getattr(self, name)
+            add(check, ok & (np.abs(arr) > MAX_COORDINATE).any(-1),
+                lambda i, arr=arr, name=name: f"field '{name}' = {arr[i].tolist()} exceeds {MAX_COORDINATE:g} m")
+        add(8, ok & ((self.rgba < 0) | (self.rgba > 1)).any(-1),
+            lambda i: f"field 'rgba' = {self.rgba[i].tolist()} must be in 0..1")
+        known = np.isin(self.type, list(GEOM_NAMES))
+        add(9, ok & ~known, lambda i: f"field 'type' = {self.type[i]} is not one of {sorted(GEOM_NAMES)}")
         need = np.where(self.type == BOX, 3, np.where(self.type == SPHERE, 1, 2))
         pos_sizes = self.size > 0
-        ok = np.where(need == 3, pos_sizes.all(-1), np.where(need == 1, pos_sizes[:, 0], pos_sizes[:, :2].all(-1)))
-        if not ok.all():
-            i = int(np.argmin(ok))
-            raise SceneFormatError(f"{where}[{i}]: field 'size' = {self.size[i].tolist()} must be positive "
-                                   f"for a {GEOM_NAMES[int(self.type[i])]}")
+        sized = np.where(need == 3, pos_sizes.all(-1), np.where(need == 1, pos_sizes[:, 0], pos_sizes[:, :2].all(-1)))
+        add(10, ok & known & ~sized, lambda i: f"field 'size' = {self.size[i].tolist()} must be positive "
+                                               f"for a {GEOM_NAMES[int(self.type[i])]}")
         norms = np.linalg.norm(self.quat, axis=-1)
-        if g and np.abs(norms - 1).max() > 1e-3:
-            i = int(np.argmax(np.abs(norms - 1)))
-            raise SceneFormatError(f"{where}[{i}]: field 'quat' has norm {norms[i]:.4f}, expected a unit quaternion")
-        if ((self.category < 0) | (self.category >= len(CATEGORIES))).any():
-            raise SceneFormatError(f"{where}: field 'category' out of range")
+        add(11, ok & (np.abs(norms - 1) > 1e-3),
+            lambda i: f"field 'quat' has norm {norms[i]:.4f}, expected a unit quaternion")
+        add(12, ok & ((self.category < 0) | (self.category >= len(CATEGORIES))),
+            lambda i: f"field 'category' = {self.category[i]} is out of range")
+        return [m for _, _, m in sorted(out, key=lambda t: (t[1], t[0]))]   # check by check, as validate reports
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,13 +199,21 @@ class Scene:
     source: str = "procedural"
 
     def validate(self, where: str | None = None) -> None:
+        """Raise SceneFormatError with the first of `problems(where)`."""
+        problems = self.problems(where)
+        if problems:
+            raise SceneFormatError(problems[0])
+
+    def problems(self, where: str | None = None, index=None) -> list[str]:
+        """Every problem of the extent and the geoms (`Geoms.problems`), one message each."""
         where = where or f"scene '{self.name}'"
         x0, y0, x1, y1 = self.extent
+        out = []
         if max(abs(v) for v in self.extent) > MAX_COORDINATE:
-            raise SceneFormatError(f"{where}: field 'extent' = {list(self.extent)} exceeds {MAX_COORDINATE:g} m")
-        if not (x1 > x0 and y1 > y0):
-            raise SceneFormatError(f"{where}: field 'extent' = {list(self.extent)} must have xmax > xmin, ymax > ymin")
-        self.geoms.validate(f"{where}: geoms")
+            out.append(f"{where}: field 'extent' = {list(self.extent)} exceeds {MAX_COORDINATE:g} m")
+        elif not (x1 > x0 and y1 > y0):
+            out.append(f"{where}: field 'extent' = {list(self.extent)} must have xmax > xmin, ymax > ymin")
+        return out + self.geoms.problems(f"{where}: geoms", index)
 
     def to_dict(self) -> dict:
         g = self.geoms
@@ -217,49 +235,87 @@ class Scene:
 
     @staticmethod
     def from_dict(d: dict, where: str = "<scene>") -> "Scene":
-        if not isinstance(d, dict):
-            raise SceneFormatError(f"{where}: top level must be a JSON object")
-        if d.get("format") != SCENE_FORMAT:
-            raise SceneFormatError(f"{where}: field 'format' = {d.get('format')!r}, expected {SCENE_FORMAT!r}")
-        for key in ("name", "style", "extent", "geoms"):
-            if key not in d:
-                raise SceneFormatError(f"{where}: missing field '{key}'")
-        extent = d["extent"]
-        if not (isinstance(extent, list) and len(extent) == 4 and all(_is_number(v) for v in extent)):
-            raise SceneFormatError(f"{where}: field 'extent' must be a list of 4 numbers [xmin, ymin, xmax, ymax]")
-        items = d["geoms"]
-        if not isinstance(items, list):
-            raise SceneFormatError(f"{where}: field 'geoms' must be a list")
-        cols = {k: [] for k in ("type", "pos", "quat", "size", "rgba", "category")}
-        for i, item in enumerate(items):
-            at = f"{where}: geoms[{i}]"
-            if not isinstance(item, dict):
-                raise SceneFormatError(f"{at}: must be an object")
-            t = item.get("type")
-            if t not in GEOM_TYPES:
-                raise SceneFormatError(f"{at}: field 'type' = {t!r} is not one of {sorted(GEOM_TYPES)}")
-            cat = item.get("category", "misc")
-            if cat not in CATEGORIES or cat in RESERVED_CATEGORIES:
-                allowed = [c for c in CATEGORIES if c not in RESERVED_CATEGORIES]
-                reserved = " (reserved for an episode's objects)" if cat in RESERVED_CATEGORIES else ""
-                raise SceneFormatError(f"{at}: field 'category' = {cat!r}{reserved} is not one of {allowed}")
-            cols["type"].append(GEOM_TYPES[t])
-            cols["category"].append(CATEGORIES.index(cat))
-            for key, n, default in (("pos", 3, None), ("size", 3, None), ("quat", 4, (1.0, 0, 0, 0)),
-                                    ("rgba", 4, CATEGORY_RGBA[cat])):
-                v = item.get(key, default)
-                if v is None:
-                    raise SceneFormatError(f"{at}: missing field '{key}'")
-                if key == "size" and isinstance(v, list) and 1 <= len(v) < 3:
-                    v = list(v) + [0.0] * (3 - len(v))
-                if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v)):
-                    raise SceneFormatError(f"{at}: field '{key}' must be a list of {n} numbers, got {v!r}")
-                cols[key].append([float(x) for x in v])
-        geoms = Geoms.from_rows(**cols)
-        scene = Scene(name=str(d["name"]), style=str(d["style"]), extent=tuple(float(v) for v in extent),
-                      geoms=geoms, source=str(d.get("source", "procedural")))
-        scene.validate(where)
+        """The scene of a parsed file; SceneFormatError with its first problem (`parse_scene` has them all)."""
+        scene, problems = parse_scene(d, where)
+        if problems:
+            raise SceneFormatError(problems[0])
         return scene
+
+
+# the size numbers each geom type reads (MuJoCo's conventions); the rest must be 0 or left out
+SIZE_FIELDS = {"sphere": ("radius",), "capsule": ("radius", "half-length"), "cylinder": ("radius", "half-height"),
+               "box": ("half-x", "half-y", "half-z")}
+
+
+def parse_geom(item, at: str) -> tuple[dict | None, list[str]]:
+    """(one geom's columns, []) or (None, its problems) for a file's geom object; messages start with `at`."""
+    if not isinstance(item, dict):
+        return None, [f"{at}: must be an object"]
+    problems = []
+    t = item.get("type")
+    if t not in GEOM_TYPES:
+        problems.append(f"{at}: field 'type' = {t!r} is not one of {sorted(GEOM_TYPES)}")
+    cat = item.get("category", "misc")
+    if not isinstance(cat, str) or cat not in CATEGORIES or cat in RESERVED_CATEGORIES:
+        allowed = [c for c in CATEGORIES if c not in RESERVED_CATEGORIES]
+        reserved = " (reserved for an episode's objects)" if cat in RESERVED_CATEGORIES else ""
+        problems.append(f"{at}: field 'category' = {cat!r}{reserved} is not one of {allowed}")
+        cat = "misc"
+    row = {"type": GEOM_TYPES.get(t, 0), "category": CATEGORIES.index(cat)}
+    for key, n, default in (("pos", 3, None), ("size", 3, None), ("quat", 4, (1.0, 0, 0, 0)),
+                            ("rgba", 4, CATEGORY_RGBA[cat])):
+        v = item.get(key, default)
+        if v is None:
+            problems.append(f"{at}: missing field '{key}'")
+            continue
+        if key == "size" and isinstance(v, list) and 1 <= len(v) < 3:
+            v = list(v) + [0.0] * (3 - len(v))
+        if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v)):
+            problems.append(f"{at}: field '{key}' must be a list of {n} numbers, got {v!r}"[:300])
+            continue
+        if key == "size" and t in GEOM_TYPES:
+            used = SIZE_FIELDS[t]
+            if any(float(x) != 0.0 for x in v[len(used):]):
+                problems.append(f"{at}: field 'size' = {list(v)}: a {t} takes {len(used)} number"
+                                f"{'s' if len(used) > 1 else ''} [{', '.join(used)}]; the rest would be ignored "
+                                "(leave them out or make them 0)")
+        row[key] = [float(x) for x in v]
+    return (None, problems) if problems else (row, [])
+
+
+def parse_scene(d, where: str = "<scene>") -> tuple["Scene | None", list[str]]:
+    """(scene, problems) of a parsed scene file: every problem found, one message each, naming `where`, the
+    geom and the field; the scene is None when a problem keeps it from being built or any problem is found."""
+    if not isinstance(d, dict):
+        return None, [f"{where}: top level must be a JSON object"]
+    problems = []
+    if d.get("format") != SCENE_FORMAT:
+        problems.append(f"{where}: field 'format' = {d.get('format')!r}, expected {SCENE_FORMAT!r}")
+    problems += [f"{where}: missing field '{key}'" for key in ("name", "style", "extent", "geoms") if key not in d]
+    extent = d.get("extent")
+    if "extent" in d and not (isinstance(extent, list) and len(extent) == 4 and all(_is_number(v) for v in extent)):
+        problems.append(f"{where}: field 'extent' must be a list of 4 numbers [xmin, ymin, xmax, ymax]")
+        extent = None
+    items = d.get("geoms")
+    if "geoms" in d and not isinstance(items, list):
+        problems.append(f"{where}: field 'geoms' must be a list")
+    items = items if isinstance(items, list) else []
+    rows, index = [], []
+    for i, item in enumerate(items):
+        row, bad = parse_geom(item, f"{where}: geoms[{i}]")
+        problems += bad
+        if row is not None:
+            rows.append(row)
+            index.append(i)
+    cols = {k: [r[k] for r in rows] for k in ("type", "pos", "quat", "size", "rgba", "category")}
+    geoms = Geoms.from_rows(**cols)
+    if problems and extent is None:
+        return None, problems
+    scene = Scene(name=str(d.get("name")), style=str(d.get("style")),
+                  extent=tuple(float(v) for v in extent or (0.0, 0.0, 1.0, 1.0)), geoms=geoms,
+                  source=str(d.get("source", "procedural")))
+    problems += scene.problems(where, index)
+    return (None if problems else scene), problems
 
 
 def _is_number(v) -> bool:
