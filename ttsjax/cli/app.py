@@ -1,5 +1,6 @@
 """`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
-`ttsjax rescore` and `ttsjax scene ...` (look at the world).
+`ttsjax rescore`, `ttsjax scene ...` (look at the world, check your own files) and `ttsjax episodes generate`
+(episodes for any map).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
 surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
@@ -23,8 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_rescore_parser(sub)
     add_sweep_parser(sub)
     from ttsjax.cli import scene as scene_cli
+    from ttsjax.cli.episodes import add_episodes_commands
 
     scene_cli.add_scene_commands(sub)
+    add_episodes_commands(sub)
     return parser
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -79,6 +80,20 @@ def positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
     return v
+
+
+class EpisodesArgument(argparse.Action):
+    """`--episodes N` (a count: dest `episodes`) or `--episodes FILE` (an episode file: dest `episodes_file`);
+    given twice, both."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        if re.fullmatch(r"\s*[-+]?\d+\s*", value):
+            try:
+                namespace.episodes = positive_int(value)
+            except argparse.ArgumentTypeError as e:
+                raise argparse.ArgumentError(self, str(e)) from None
+        else:
+            namespace.episodes_file = value
 
 
 PARSE = {"posint": positive_int, "int": int, "float": float, "weights": weights, "str": None}

@@ -8,7 +8,7 @@ import datetime
 import sys
 from pathlib import Path
 
-from ttsjax.cli.common import CliError, add_option_arguments, setup_jax
+from ttsjax.cli.common import CliError, EpisodesArgument, add_option_arguments, setup_jax
 from ttsjax.cli.vlm_args import add_vlm_arguments
 from ttsjax.evaluation.options import OPTIONS
 
@@ -16,7 +16,12 @@ from ttsjax.evaluation.options import OPTIONS
 def add_run_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_option_arguments(p, [o for o in OPTIONS.values() if o.cli and o.group is None])
+    opts = [o for o in OPTIONS.values() if o.cli and o.group is None]
+    add_option_arguments(p, [o for o in opts if o.name != "episodes"])
+    p.add_argument("--episodes", action=EpisodesArgument, default=None, metavar="N|FILE",
+                   help="N: the first N episodes of each split; FILE: an episode file of your own (.jsonl or "
+                        ".jsonl.gz, docs/formats.md, 'Bring your own world'), with --maps for maps of your own; "
+                        "give it twice for both (--episodes FILE --episodes N)")
     p.add_argument("--detector-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a knob of the baseline stop detector (repeatable): px50, px_scale, vis_power, sim_power, "
                         "resolution, max_box_w, max_box_h (docs/protocol.md)")
@@ -30,7 +35,12 @@ def _cell(m: dict, key: str) -> str:
 
 
 def format_table(metrics: dict, splits, label: str) -> str:
-    """The paper's layout: one row, NE / SR / OSR / SPL per split."""
+    """The paper's layout: one row, NE / SR / OSR / SPL per split (the episodes' split field). A split without
+    metrics raises CliError: a column of n/a would hide that none of its episodes was evaluated."""
+    empty = [s for s in splits if not (metrics.get(s.upper()) or metrics.get(s))]
+    if empty:
+        raise CliError(f"no episode of split {empty[0]!r} was evaluated (metrics group episodes by their field "
+                       f"'split'; groups: {', '.join(k for k in metrics if '/' not in k and k != 'all')})")
     head = f"| {'method':<28} |" + "".join(f" {s.upper():>7} NE | {'SR':>5} | {'OSR':>5} | {'SPL':>5} |"
                                             for s in splits)
     rule = "|" + "-" * 30 + "|" + "------------|-------|-------|-------|" * len(splits)
@@ -75,6 +85,9 @@ def cmd_run(args) -> int:
     ev = EV.Evaluator(config, host_proposer=host)
     params = runspec.eval_params(ev, args)
     run_config = runspec.run_config(args, splits, eps, config, ev, host, params, out)
+    if args.resume and (changed := runspec.resume_problems(out, run_config)):
+        runspec.close_host(host, out)
+        raise CliError(f"refusing to resume {out}: {'; '.join(changed)}")
     if args.vlm == "openai":
         from ttsjax.policy.vlm.proposer import cost_line
 

@@ -1,6 +1,6 @@
 """`ttsjax scene ...`: look at the world an episode is flown in.
 
-    ttsjax scene list <split>
+    ttsjax scene list <split>  |  ttsjax scene list --episodes FILE [--maps DIR_OR_FILE] [<split>]
         one line per episode: id, map, target type, reference length (m), easy/hard.
     ttsjax scene show <split>/<index> --out episode.png [--resolution 64]
         a PNG: top-down map of the episode's scene (geom footprints coloured by category), a close-up of the
@@ -20,8 +20,14 @@
         uav_body_id, geomid)` on the exported model reproduces it (the depth is cast on the geoms as the
         exported model holds them, so the MJCF's 6-digit rounding does not come between the two).
 
-An episode is named `<split>/<index>` (0-based position in the split) or `<split>/<episode_id>`.
-User errors (unknown split, index out of range, ...) print one line to stderr and return exit code 2.
+    ttsjax scene validate FILE... [--maps DIR_OR_FILE]
+        every problem of map files, map indexes and episode files at once (`ttsjax.world.validate`): format
+        errors, starts and objects inside geoms, reference paths that collide or end out of sight of the
+        target; exit 2 if any.
+
+An episode is named `<split>/<index>` (0-based position in the split) or `<split>/<episode_id>`; with
+`--episodes FILE` (your own episodes, `--maps DIR_OR_FILE` for maps of your own) by its index or its id in
+that file. User errors (unknown split, index out of range, ...) print one line to stderr and return exit code 2.
 """
 
 from __future__ import annotations
@@ -45,7 +51,7 @@ def _episodes(split: str):
     from ttsjax.world import splits as splits_lib
 
     if split not in E.SPLITS:
-        raise SceneCliError(f"unknown split {split!r}; valid splits: {', '.join(E.SPLITS)}")
+        raise SceneCliError(str(E.unknown_split(split)))
     if E.split_path(split).exists():
         return E.load_split(split)      # a malformed file's EpisodeFormatError takes the one error path
     parent = E.SPLITS[split].parent
@@ -57,8 +63,30 @@ def _episodes(split: str):
                         f"{', '.join(have) or 'none'}")
 
 
-def resolve_episode(ref: str):
-    """`<split>/<index>` or `<split>/<episode_id>` -> the Episode."""
+def _file_episodes(args):
+    """The episodes of `--episodes FILE` (with `--maps`)."""
+    from ttsjax.world import sources
+
+    return sources.read_episodes(args.episodes, args.maps)
+
+
+def resolve_episode(ref: str, args=None):
+    """`<split>/<index>` or `<split>/<episode_id>` -> the Episode; with `args.episodes` (a file), `<index>` or
+    `<episode_id>` in that file."""
+    if args is not None and getattr(args, "episodes", None):
+        eps = _file_episodes(args)
+        if re.fullmatch(r"\d+", ref):
+            if int(ref) >= len(eps):
+                raise SceneCliError(f"episode index {ref} is out of range for {args.episodes} ({len(eps)} "
+                                    f"episodes: indices 0..{len(eps) - 1})")
+            return eps[int(ref)]
+        for e in eps:
+            if e.episode_id == ref:
+                return e
+        raise SceneCliError(f"episode {ref!r} is neither an index (0..{len(eps) - 1}) nor an episode id of "
+                            f"{args.episodes}")
+    if args is not None and getattr(args, "maps", None):
+        raise SceneCliError("--maps gives the maps of an episode file of your own (--episodes FILE)")
     if "/" not in ref:
         raise SceneCliError(f"episode {ref!r}: expected <split>/<index>, e.g. ts/0")
     split, key = ref.split("/", 1)
@@ -79,7 +107,18 @@ def resolve_episode(ref: str):
 # ------------------------------------------------------------------------------------------------ list
 
 def cmd_list(args) -> int:
-    eps = _episodes(args.split)
+    if args.episodes:
+        from ttsjax.world import sources
+
+        eps = _file_episodes(args)
+        if args.split is not None:
+            eps = sources.select(eps, [args.split], where=args.episodes)[1]
+    elif args.maps:
+        raise SceneCliError("--maps gives the maps of an episode file of your own (--episodes FILE)")
+    elif args.split is None:
+        raise SceneCliError("scene list: name a split (e.g. ts) or an episode file (--episodes FILE)")
+    else:
+        eps = _episodes(args.split)
     w_id = max([len(e.episode_id) for e in eps] + [1])
     w_map = max([len(e.scene) for e in eps] + [1])
     w_t = max([len(e.target.type) for e in eps] + [1])
@@ -92,7 +131,7 @@ def cmd_list(args) -> int:
 # ------------------------------------------------------------------------------------------------ show
 
 def cmd_show(args) -> int:
-    episode = resolve_episode(args.episode)
+    episode = resolve_episode(args.episode, args)
     setup_jax()
     from ttsjax.viz.topdown import render_episode_figure
 
@@ -104,12 +143,27 @@ def cmd_show(args) -> int:
 # ------------------------------------------------------------------------------------------------ export
 
 def cmd_export(args) -> int:
-    episode = resolve_episode(args.episode)
+    episode = resolve_episode(args.episode, args)
     setup_jax()
     from ttsjax.sim.export import export_episode
 
     export_episode(episode, args.out, args.depth, args.resolution)
     print(f"wrote {args.out}" + (f" and {args.depth}" if args.depth else ""))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ validate
+
+def cmd_validate(args) -> int:
+    from ttsjax.world import validate
+
+    problems = validate.problems(args.files, maps=args.maps)
+    for p in problems:
+        print(p)
+    if problems:
+        raise SceneCliError(f"{len(problems)} problem{'s' if len(problems) > 1 else ''} in "
+                            f"{len({p.split(': ', 1)[0] for p in problems})} of {len(args.files)} files")
+    print(f"{len(args.files)} file{'s' if len(args.files) > 1 else ''}: no problem found")
     return 0
 
 
@@ -128,9 +182,17 @@ def _resolution(text: str) -> int:
 def add_scene_commands(subparsers) -> argparse.ArgumentParser:
     """Register `scene` (with `list`, `show`, `export`) on an argparse subparsers object; each leaf sets
     `func(args) -> exit code` (user errors are printed and give 2)."""
-    p = subparsers.add_parser("scene", help="look at the episodes' scenes: list, show, export",
+    p = subparsers.add_parser("scene", help="look at the episodes' scenes: list, show, export, validate",
                               description="Look at the episodes' scenes.")
-    sub = p.add_subparsers(dest="scene_command", metavar="{list,show,export}")
+    sub = p.add_subparsers(dest="scene_command", metavar="{list,show,export,validate}")
+
+    def own_files(q):
+        q.add_argument("--episodes", default=None, metavar="FILE",
+                       help="an episode file of your own (.jsonl or .jsonl.gz); episodes are then named by index "
+                            "or id in it")
+        q.add_argument("--maps", default=None, metavar="DIR_OR_FILE",
+                       help="maps of your own the episodes fly in: a folder (with or without index.json) or a file")
+
 
     def usage(args):
         p.print_help(sys.stderr)
@@ -140,21 +202,36 @@ def add_scene_commands(subparsers) -> argparse.ArgumentParser:
     q = sub.add_parser("list", help="one line per episode of a split",
                        description="One line per episode: id, map, target type, reference length (m), "
                                    "difficulty.")
-    q.add_argument("split", help="split name, e.g. ts, uo, um, ci_ts")
+    q.add_argument("split", nargs="?", default=None,
+                   help="split name, e.g. ts, uo, um, ci_ts (with --episodes: a split field value to keep)")
+    own_files(q)
     q.set_defaults(func=cmd_list)
     q = sub.add_parser("show", help="PNG: top-down map, start, target, distractors, path, five depth views",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0")
+    q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0 (with --episodes: "
+                                   "<index> or <episode_id>)")
+    own_files(q)
     q.add_argument("--out", required=True, help="PNG file to write")
     q.add_argument("--resolution", type=_resolution, default=64, help="depth view size (square)")
     q.set_defaults(func=cmd_show)
     q = sub.add_parser("export", help="the episode's MJCF and its start-pose depth (npz)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0")
+    q.add_argument("episode", help="<split>/<index> or <split>/<episode_id>, e.g. ts/0 (with --episodes: "
+                                   "<index> or <episode_id>)")
+    own_files(q)
     q.add_argument("--out", required=True, help="MJCF (.xml) file to write")
     q.add_argument("--depth", default=None, help="npz file for the five depth views and their cameras")
     q.add_argument("--resolution", type=_resolution, default=32, help="depth view size (square)")
     q.set_defaults(func=cmd_export)
+    q = sub.add_parser("validate", help="every problem of map and episode files at once (exit 2 if any)",
+                       description="Check map files (.json), map indexes (index.json) and episode files (.jsonl, "
+                                   ".jsonl.gz): format errors, starts and objects inside geoms, reference paths "
+                                   "that collide or end out of sight of the target. Every problem is printed; "
+                                   "exit 2 if any.")
+    q.add_argument("files", nargs="+", metavar="FILE", help="map, map index or episode files")
+    q.add_argument("--maps", default=None, metavar="DIR_OR_FILE",
+                   help="maps the episode files fly in (besides maps among FILE and the committed ones)")
+    q.set_defaults(func=cmd_validate)
     return p
 
 

@@ -92,7 +92,7 @@ def stage_episode(env: Environment, ep: Episode, pads) -> EpisodeArrays:
 def register_scene(env: Environment, ep: Episode, slot: int) -> None:
     """What `env.load` registers: the episode's obstacles as the MuJoCo depth backend's scene `slot`."""
     if env.depth_host is not None:
-        env.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms]))
+        env.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.episode_map(ep).geoms]))
 
 
 def stack(trees):

@@ -137,7 +137,7 @@ class StepLog:
 def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
     """Host -> device form of one episode."""
     parts = [ep.target.geoms("target")] + [d.geoms("distractor") for d in ep.distractors]
-    geoms = Geoms.concatenate(parts + [maps.load_map(ep.scene).geoms])
+    geoms = Geoms.concatenate(parts + [maps.episode_map(ep).geoms])
     owner = np.full(pad_geoms, -1, np.int32)        # -1: the map (and padding)
     start = 0
     for i, g in enumerate(parts):                   # 0: the target, d >= 1: distractor d
@@ -387,12 +387,12 @@ class Environment:
     def pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
         cfg = self.config
-        n_geoms = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
+        n_geoms = max(len(maps.episode_map(e).geoms) + len(e.object_geoms()) for e in episodes)
         n_path = max(len(assistant.level_reference(cfg.assistant, e.reference_path)) for e in episodes)
         return bucket_size(n_geoms, cfg.geom_bucket), bucket_size(n_path, cfg.path_bucket)
 
     def load(self, ep: Episode, slot: int, pads) -> EpisodeArrays:
         """Episode `ep` put into batch slot `slot`, padded to `pads` (registered with the host depth backend)."""
         if self.depth_host is not None:
-            self.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.load_map(ep.scene).geoms]))
+            self.depth_host.register(slot, Geoms.concatenate([ep.object_geoms(), maps.episode_map(ep).geoms]))
         return episode_arrays(ep, slot, dataclasses.replace(self.config, path_bucket=pads[1]), pads[0])

@@ -106,9 +106,14 @@ MAX_DECISION_TIME = 60.0
 class RunOptions:
     """The settings of one `ttsjax run` (or one configuration of a sweep), in the parser's order."""
 
-    split: str = opt("str", "ci", "episodes", "split name(s), comma-separated: ts, uo, um, ci_ts, ..., "
-                     "or 'ci' (= ci_ts,ci_uo,ci_um) or 'all' (= ts,uo,um)")
+    split: str | None = opt("str", None, "episodes", "split name(s), comma-separated: ts, uo, um, ci_ts, ..., "
+                            "or 'ci' (= ci_ts,ci_uo,ci_um) or 'all' (= ts,uo,um); unset: ci. With an episode "
+                            "file: values of its episodes' split field (unset: every one)")
     episodes: int | None = opt("posint", None, "episodes", "first N episodes of each split")
+    episodes_file: str | None = opt("str", None, "episodes", "an episode file of your own (.jsonl or .jsonl.gz, "
+                                    "docs/formats.md); `--episodes FILE` says the same")
+    maps: str | None = opt("str", None, "episodes", "maps of your own the episode file flies in: a folder of map "
+                           "files (with or without index.json) or one map file")
     proposer: str = opt("str", "surrogate", "static",
                         "surrogate, random, fixed, straight, cma (sampled), cma_greedy (docs/learned.md)")
     protocol: str = opt("str", "baseline", "static", "evaluation rules: baseline (TravelUAV's, no oracles) or "

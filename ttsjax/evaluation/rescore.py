@@ -66,7 +66,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     episodes = [eps[i] for i in first["episode_id"]]
     n = first["candidates"].shape[1]
     valid = np.arange(n) < par
-    pad = max(len(maps.load_map(e.scene).geoms) + len(e.object_geoms()) for e in episodes)
+    pad = max(len(maps.episode_map(e).geoms) + len(e.object_geoms()) for e in episodes)
     pad = bucket_size(pad, 256)
     depth_fn = jax.jit(jax.vmap(depth_lib.make_depth_fn("jax", resolution)))
     frames = jax.jit(jax.vmap(depth_lib.camera_frames))
@@ -75,7 +75,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     for s in range(0, len(episodes), batch):
         chunk = episodes[s:s + batch]
         geoms = jax.tree.map(lambda *a: jnp.stack(a), *[collision.to_device_geoms(
-            Geoms.concatenate([e.object_geoms(), maps.load_map(e.scene).geoms]), pad) for e in chunk])
+            Geoms.concatenate([e.object_geoms(), maps.episode_map(e).geoms]), pad) for e in chunk])
         pos = jnp.asarray(np.array([e.start_pos for e in chunk]), jnp.float32)
         yaw = jnp.asarray(np.array([e.start_yaw for e in chunk]), jnp.float32)
         views = depth_fn(geoms, pos, yaw)

@@ -52,7 +52,8 @@ from ttsjax.evaluation.run_folder import (  # noqa: F401 - part of this module's
 from ttsjax.world.files import TMP_PATTERN, atomic_write
 
 XYZ = pa.list_(pa.float64(), 3)
-DEFAULT_IGNORED_CONFIG_KEYS = frozenset({"resume", "overwrite", "out_dir", "notes"})
+# "world_paths": where the episode and map files were (their contents, "world", are compared)
+DEFAULT_IGNORED_CONFIG_KEYS = frozenset({"resume", "overwrite", "out_dir", "notes", "world_paths"})
 SCORE_TERMS = ("total", "safety", "alignment", "progress")
 
 

@@ -17,35 +17,45 @@ CI_SPLITS = ("ci_ts", "ci_uo", "ci_um")
 SPLIT_ALIASES = {"ci": CI_SPLITS, "all": ("ts", "uo", "um")}
 
 
-def resolve_splits(text: str) -> list[str]:
-    """Split names of a comma-separated --split value, aliases expanded; SettingsError lists the valid ones."""
+def resolve_splits(text: str | None) -> list[str]:
+    """Split names of a comma-separated --split value (None: "ci"), aliases expanded; SettingsError lists the
+    valid ones and says how to run a file of your own."""
     from ttsjax.world import episodes as E
 
     names: list[str] = []
-    for part in [s.strip() for s in text.split(",") if s.strip()]:
+    for part in [s.strip() for s in ("ci" if text is None else text).split(",") if s.strip()]:
         names += list(SPLIT_ALIASES.get(part, (part,)))
     for n in names:
         if n not in E.SPLITS:
-            raise SettingsError(f"unknown split {n!r}; valid: {', '.join(list(E.SPLITS) + list(SPLIT_ALIASES))}")
+            raise SettingsError(str(E.unknown_split(n, SPLIT_ALIASES)))
     if not names:
         raise SettingsError("--split is empty")
     return names
 
 
 def load_episodes(args) -> tuple[list[str], list]:
-    """(split names, episodes): every split of `args.split`, the first `args.episodes` of each. The maps they
-    fly in are read here too (cached, so the evaluator reads them again for free): a malformed episode or map
-    file raises its `SceneFormatError` before a run writes anything."""
+    """(split names, episodes): every split of `args.split`, the first `args.episodes` of each; with
+    `args.episodes_file`, the episodes of that file (and the maps of `args.maps`), grouped by their split field.
+    The maps they fly in are read here too (cached, so the evaluator reads them again for free): a malformed
+    episode or map file raises its `SceneFormatError` before a run writes anything."""
     from ttsjax.world import episodes as E
-    from ttsjax.world import maps
+    from ttsjax.world import maps, sources
 
-    splits = resolve_splits(args.split)
-    eps = []
-    for s in splits:
-        chosen = E.load_split(s)
-        eps += chosen[: args.episodes] if args.episodes else chosen
-    for name in dict.fromkeys(e.scene for e in eps):
-        maps.load_map(name)
+    file, maps_path = getattr(args, "episodes_file", None), getattr(args, "maps", None)
+    if file is not None:
+        wanted = None if args.split is None else [s.strip() for s in args.split.split(",") if s.strip()]
+        splits, eps = sources.select(sources.read_episodes(file, maps_path), wanted, args.episodes, where=file)
+    else:
+        if maps_path is not None:
+            raise SettingsError("--maps gives the maps of an episode file of your own (--episodes FILE); the "
+                                "built-in splits fly in the committed maps")
+        splits = resolve_splits(args.split)
+        eps = []
+        for s in splits:
+            chosen = E.load_split(s)
+            eps += chosen[: args.episodes] if args.episodes else chosen
+    for e in {e.scene: e for e in eps}.values():
+        maps.episode_map(e)
     return splits, eps
 
 
@@ -177,7 +187,30 @@ def run_config(args, splits, eps, config, ev, host, params, out, command: str = 
         "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
         "checkpoint": checkpoint_info(ev.proposer),
         "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
+        **world_section(eps, getattr(args, "maps", None)),
     }
+
+
+def world_section(eps, maps_option=None) -> dict:
+    """config.json's record of the episode files and maps a run reads (`ttsjax.world.sources.record`):
+    "world" (content hashes, compared on resume) and "world_paths" (where they were; not compared)."""
+    from ttsjax.world import sources
+
+    world, paths = sources.record(eps, maps_option)
+    return {"world": world, "world_paths": paths}
+
+
+def resume_problems(out, config: dict) -> list[str]:
+    """Why `config` cannot resume the run in `out`, file by file (an episode file or map that changed, or
+    other episode files): empty if nothing there, or nothing of the world differs."""
+    from ttsjax.world import sources
+
+    path = Path(out) / "config.json"
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    return sources.changes(stored, config) if isinstance(stored, dict) else []
 
 
 def close_host(host, out) -> None:

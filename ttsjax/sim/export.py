@@ -45,7 +45,7 @@ def episode_geoms(episode, scene=None):
     from ttsjax.world import maps
     from ttsjax.world import scene as sc
 
-    scene = scene or maps.load_map(episode.scene)
+    scene = scene or maps.episode_map(episode)
     return sc.Geoms.concatenate([episode.object_geoms(), scene.geoms])
 
 
@@ -57,7 +57,7 @@ def episode_mjcf(episode, scene=None, max_depth: float = MAX_DEPTH) -> str:
     from ttsjax.world import maps
     from ttsjax.world import scene as sc
 
-    scene = scene or maps.load_map(episode.scene)
+    scene = scene or maps.episode_map(episode)
     x0, y0, x1, y1 = scene.extent
     pos = [float(v) for v in episode.start_pos]
     uav = quadrotor.uav_body_xml(quadrotor.QuadParams(), pos=pos)

@@ -187,7 +187,7 @@ class ViewRenderer:
         """`rgb` of an `episodes.Episode` (its map plus its target and distractors)."""
         from ttsjax.world import maps
 
-        return self.rgb(episode.episode_id, maps.load_map(episode.scene), episode.object_geoms(), pos, yaw)
+        return self.rgb(episode.episode_id, maps.episode_map(episode), episode.object_geoms(), pos, yaw)
 
     def close(self) -> None:
         while self._cache:

@@ -145,7 +145,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         # program as an uninterrupted run); only the missing episodes of unfinished ones are queued
         members = group.configs if not group.host else todo
         params = [runspec.eval_params(ev, c.args()) for c in members]
-        union: dict[tuple, int] = {}          # (split, episode id) -> position in `episodes`
+        union: dict[tuple, int] = {}          # (file, map file, split, id) -> position in `episodes`
         episodes: list = []
         remaining, items = {}, []
         for ci, c in enumerate(members):
@@ -163,7 +163,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
             for k, e in enumerate(c.episodes):  # random stream: the position in its run, as `ttsjax run` has it
                 if e.episode_id in done:
                     continue
-                u = union.setdefault((e.split, e.episode_id), len(episodes))
+                u = union.setdefault((e.source, e.map_file, e.split, e.episode_id), len(episodes))
                 if u == len(episodes):
                     episodes.append(e)
                 items.append((u, ci, k))

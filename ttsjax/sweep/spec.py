@@ -26,7 +26,9 @@ except ImportError:  # pragma: no cover - Python 3.10
 SWEEP_LEVEL = tuple(k for k, o in OPTIONS.items() if o.role == "sweep")   # `ttsjax run` options a grid cannot set
 TOP_LEVEL = ("name", "description", "fixed", "grid", "include")
 # config.json keys that do not change any episode's result: not compared when a configuration resumes
-RESUME_IGNORED = frozenset({"resume", "overwrite", "out_dir", "notes", "sweep", "eval.batch_size"})
+# ("world_paths": where the episode and map files were; their contents, "world", are compared)
+RESUME_IGNORED = frozenset({"resume", "overwrite", "out_dir", "notes", "sweep", "eval.batch_size",
+                            "world_paths"})
 # configurations a grid may expand to (`ttsjax sweep --max-configurations` raises it); checked on the list
 # lengths before expanding: a 10^6-configuration grid took minutes just to validate and print
 MAX_CONFIGURATIONS = 10_000
@@ -303,7 +305,8 @@ def _value_problems_of(settings: dict) -> list[str]:
     args = cfg.args()
     out = []
     try:
-        runspec.resolve_splits(args.split)
+        if args.episodes_file is None:        # the split names of an episode file are checked when it is read
+            runspec.resolve_splits(args.split)
     except SettingsError as e:
         out.append(str(e).replace("--split", "split"))
     try:
@@ -394,12 +397,14 @@ def expand(raw: dict, source=None, max_configurations: int = MAX_CONFIGURATIONS
     # each value on its own, through the existing validators (EvalConfig, splits, ranges)
     base = {**_defaults(), **fixed}
     seen: set[str] = set()
+    # a grid that reads an episode file anywhere: its split values are that file's, checked when it is read
+    own_file = {"episodes_file": "-"} if any("episodes_file" in e for e in [fixed, grid, *includes]) else {}
 
     def check_values(where, entries):
         # each place is reported (the labels differ); `seen` only keeps the configurations from repeating them
         for key, vals in entries.items():
             for i, v in enumerate(vals if where == "grid" else [vals]):
-                for p in _value_problems_of({**_defaults(), key: v}):
+                for p in _value_problems_of({**_defaults(), key: v, **own_file}):
                     label = f"{where}.{key}[{i}]" if where == "grid" else f"{where}.{key}"
                     seen.add(p)
                     problems.append(f"{label}: {p}")
@@ -430,7 +435,8 @@ def expand(raw: dict, source=None, max_configurations: int = MAX_CONFIGURATIONS
     configs = []
     first: dict[str, int] = {}
     for index, (origin, settings) in enumerate(entries):
-        settings = {**settings, "split": ",".join(runspec.resolve_splits(settings["split"]))}
+        if settings.get("episodes_file") is None:
+            settings = {**settings, "split": ",".join(runspec.resolve_splits(settings["split"]))}
         for p in _value_problems_of(settings) + _combination_problems(settings):
             msg = f"{p}{_where(settings, varied)}"
             if msg not in seen:

@@ -135,7 +135,7 @@ def render_episode_figure(episode, out, resolution: int = 64):
     from ttsjax.sim import depth
     from ttsjax.world import maps
 
-    scene = maps.load_map(episode.scene)
+    scene = maps.episode_map(episode)
     geoms = episode_geoms(episode, scene)
     dep = start_depth(geoms, episode.start_pos, episode.start_yaw, resolution)
 

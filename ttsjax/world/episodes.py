@@ -14,19 +14,17 @@ import gzip
 import io
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
 from ttsjax.world import files, objects, planner
+from ttsjax.world import maps as maps_lib
 from ttsjax.world import scene as sc
 from ttsjax.world.paths import SCENES_DIR
 
 EPISODE_FORMAT = "ttsjax.episode/1"
-EPISODES_DIR = Path(
-    os.environ.get("TTSJAX_EPISODES_DIR", SCENES_DIR / "episodes")
-)
+EPISODES_DIR = SCENES_DIR / "episodes"      # the committed splits (your own files: `load_episodes(path)`)
 EASY_MAX_LENGTH = 250.0  # metres; easy iff reference_length <= this (the baseline's split)
 STOP_RANGE = 18.0  # metres; the baseline's stop detector fires below this depth to the target
 # distractors of one episode at most: the evaluator's static object slots (`EvalConfig.max_distractors`); a
@@ -43,6 +41,21 @@ INSTRUCTION_TEMPLATE = (
 
 class EpisodeFormatError(sc.SceneFormatError):
     """An episode file or record is malformed; the message names file, line/episode, field and problem."""
+
+
+HOW_TO_RUN_A_FILE = ("to run episodes of your own, pass their file (--episodes FILE.jsonl[.gz], with --maps "
+                     "DIR_OR_FILE for maps of your own; docs/formats.md, 'Bring your own world')")
+
+
+class UnknownSplitError(sc.SceneFormatError, KeyError):
+    """A split name that is not a built-in split (a user error: the message lists the valid names and says how
+    to run a file of your own). A KeyError too, as `load_split` raised before."""
+
+    __str__ = ValueError.__str__
+
+
+# split names a file may not use: "all" is the metrics' overall group, and "/" joins a split and a difficulty
+RESERVED_SPLIT_NAMES = ("all",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +89,9 @@ class Episode:
       reference_path: (P, 3) polyline from start_pos to near the target, metres.
       reference_length: its length, metres.
       difficulty: "easy" iff reference_length <= 250 m, else "hard".
+      source: the file it was read from (None if built in memory); not part of the record.
+      map_file: the scene file of its map when that is not the committed map of the name (an episode read
+        with `load_episodes(path, maps=...)`; `maps.episode_map`); not part of the record.
     """
 
     episode_id: str
@@ -89,6 +105,8 @@ class Episode:
     reference_path: np.ndarray
     reference_length: float
     difficulty: str
+    source: str | None = dataclasses.field(default=None, compare=False, repr=False)
+    map_file: str | None = dataclasses.field(default=None, compare=False, repr=False)
 
     @property
     def target_position(self) -> np.ndarray:
@@ -128,8 +146,12 @@ class Episode:
             v = getattr(self, name)
             if not (isinstance(v, str) and v):
                 fail(name, f"must be a non-empty string, got {v!r}")
+        if self.split in RESERVED_SPLIT_NAMES or "/" in self.split:
+            fail("split", f"= {self.split!r} is reserved (metrics group episodes by split: 'all' is every "
+                 "episode, '/' joins a split and a difficulty)")
         if known_scenes is not None and self.scene not in known_scenes:
-            fail("scene", f"= {self.scene!r} is not a known map; known: {sorted(known_scenes)}")
+            fail("scene", f"= {self.scene!r} is not a known map; known: {sorted(known_scenes)}; "
+                 f"{maps_lib.HOW_TO_ADD}")
         _check_vec(fail, "start_pos", self.start_pos, 3)
         if not math.isfinite(self.start_yaw):
             fail("start_yaw", "is not finite")
@@ -305,32 +327,33 @@ def episode_from_dict(d: dict, where: str = "<episode>", known_scenes=None) -> E
     return ep
 
 
-def _known_scenes():
-    try:
-        from ttsjax.world import maps
-    except ImportError:  # maps registry not available: scene names are not checked
-        return None
-    return set(maps.list_maps())
-
-
-def load_episodes(path, check_scenes: bool = True) -> list[Episode]:
-    """Read an episode file (`.jsonl.gz` or `.jsonl`, one JSON object per line) and validate every record.
-
-    With `check_scenes`, each episode's scene must be a map in `maps.list_maps()`."""
+def read_lines(path) -> list[tuple[int, str]]:
+    """(line number, text) of the non-blank lines of an episode file (gzip or plain UTF-8)."""
     path = Path(path)
-    known = _known_scenes() if check_scenes else None
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
         raise EpisodeFormatError(f"{path}: no such episode file") from None
+    except IsADirectoryError:
+        raise EpisodeFormatError(f"{path}: is a folder, not an episode file") from None
     try:
         text = (gzip.decompress(raw) if raw[:2] == b"\x1f\x8b" else raw).decode("utf-8")
     except (OSError, EOFError, UnicodeDecodeError) as e:
         raise EpisodeFormatError(f"{path}: cannot be read as gzip/UTF-8 text ({e})") from None
+    return [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip()]
+
+
+def load_episodes(path, check_scenes: bool = True, maps: maps_lib.MapSource | None = None) -> list[Episode]:
+    """Read an episode file (`.jsonl.gz` or `.jsonl`, one JSON object per line) and validate every record.
+
+    With `check_scenes`, each episode's scene must be a committed map or one of `maps` (a
+    `maps.open_maps(...)` source); an episode whose map comes from `maps` keeps that map's file
+    (`Episode.map_file`). Each episode keeps the file it was read from (`Episode.source`)."""
+    path = Path(path)
+    known = set(maps_lib.combined(maps).names()) if check_scenes else None
     episodes, seen = [], {}
-    for n, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
+    source = str(path.resolve())
+    for n, line in read_lines(path):
         where = f"{path}: line {n}"
         try:
             d = json.loads(line)
@@ -342,7 +365,8 @@ def load_episodes(path, check_scenes: bool = True) -> list[Episode]:
                 f"{where}: field 'episode_id' = {ep.episode_id!r} repeats line {seen[ep.episode_id]}"
             )
         seen[ep.episode_id] = n
-        episodes.append(ep)
+        map_file = str(maps.path(ep.scene)) if maps is not None and ep.scene in maps else None
+        episodes.append(dataclasses.replace(ep, source=source, map_file=map_file))
     if not episodes:
         raise EpisodeFormatError(f"{path}: holds no episodes")
     return episodes
@@ -370,10 +394,16 @@ def _load_split_cached(path: Path) -> tuple[Episode, ...]:
 
 
 def load_split(name: str) -> list[Episode]:
-    """The committed episodes of split `name` (cached). Unknown names raise KeyError listing valid ones."""
+    """The committed episodes of split `name` (cached). Unknown names raise UnknownSplitError (a KeyError)
+    listing the valid ones."""
     if name not in SPLITS:
-        raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}")
+        raise unknown_split(name)
     return list(_load_split_cached(split_path(name)))
+
+
+def unknown_split(name: str, aliases=()) -> UnknownSplitError:
+    return UnknownSplitError(f"unknown split {name!r}; valid splits: {', '.join(list(SPLITS) + list(aliases))}; "
+                             f"{HOW_TO_RUN_A_FILE}")
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 
 Every episode is generated from its own random stream `(seed, split, index)`, so any one can be regenerated
 alone (`generate_episode(*split_jobs(name)[i])`) and a split file is byte-identical for the same seed.
+`generate_episodes(scene, n, split, seed)` runs the same generator on any map (`ttsjax episodes generate`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ from ttsjax.world.episodes import (
     make_instruction,
     split_path,
 )
+
+# the target pools `generate_episodes` draws from: catalogue types of the seen split, the unseen split, or both
+OBJECT_POOLS = {"seen": objects.SEEN_TYPES, "unseen": objects.UNSEEN_TYPES,
+                "all": objects.SEEN_TYPES + objects.UNSEEN_TYPES}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,9 +146,13 @@ def generate_episode(
     seed: int,
     cfg: GenConfig = GenConfig(),
     cache: _MapCache | None = None,
+    distractor_types: str | None = None,
 ) -> Episode:
     """Episode `index` of `split` on map `scene_name`, from its own random stream (seed, split, index).
 
+    target_pool: the catalogue types the target is drawn from (`objects.SEEN_TYPES`, `objects.UNSEEN_TYPES`,
+      or any other tuple of types). distractor_types: "seen" keeps look-alikes to seen types (no unseen type enters a
+      seen split), "all" takes any look-alike; None: "seen" if the pool's first type is seen, else "all".
     Raises RuntimeError if no valid episode is found within `cfg.attempts` tries."""
     global _CACHE
     if cache is None:
@@ -152,11 +161,12 @@ def generate_episode(
     pc = cfg.planner
     scene, grid = cache.get(scene_name, pc)
     rng = _episode_rng(seed, split, index)
-    target_split = objects.get_type(target_pool[0]).split
+    if distractor_types is None:
+        distractor_types = "seen" if objects.get_type(target_pool[0]).split == "seen" else "all"
     for _ in range(cfg.attempts):
         target_type = target_pool[int(rng.integers(len(target_pool)))]
         pool = objects.lookalikes(target_type)
-        if target_split == "seen":  # keep unseen types out of seen splits entirely
+        if distractor_types == "seen":  # keep unseen types out of seen splits entirely
             pool = tuple(t for t in pool if objects.CATALOGUE[t].split == "seen")
         placed = _sample_objects(rng, scene, grid, target_type, pool, cfg)
         if placed is None:
@@ -267,7 +277,8 @@ def generate_split(
     order."""
     spec = SPLITS[name] if name in SPLITS else None
     if spec is None:
-        raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}")
+        raise KeyError(f"unknown split {name!r}; valid splits: {list(SPLITS)}; to generate episodes for a map of "
+                       "your own, use `generate_episodes(scene, n, split, seed)` or `ttsjax episodes generate`")
     if spec.parent is not None:
         if parent is None:
             if split_path(spec.parent).exists():
@@ -291,3 +302,24 @@ def generate_split(
             out = pool.map(_run_job, jobs_by_map, chunksize=16)
         return sorted(out, key=lambda e: e.episode_id)
     return [_run_job(j) for j in jobs]
+
+
+def generate_episodes(scene: sc.Scene, n: int, split: str, seed: int, objects_split: str = "seen",
+                      cfg: GenConfig = GenConfig(), start: int = 0, progress=None) -> list[Episode]:
+    """Episodes `start .. start + n - 1` of a split named `split` on `scene` (any map: a `Scene` you built or
+    `maps.load_map_file(path)`), by the generator of the built-in splits: start, target and look-alike
+    distractors, instruction, the planner's reference path, its clearance and line-of-sight checks. Ids are
+    `<split>-<index:05d>`; episode i comes from its own stream (seed, split, i), so the same arguments give the
+    same episodes. objects_split: "seen", "unseen" or "all" (`OBJECT_POOLS`: the target's pool; "seen" also
+    keeps distractors to seen types). `progress(i)` is called after each episode. RuntimeError names an
+    episode no valid draw was found for within `cfg.attempts` tries (a map too small or too crowded)."""
+    if objects_split not in OBJECT_POOLS:
+        raise ValueError(f"unknown object split {objects_split!r}; valid: {list(OBJECT_POOLS)}")
+    cache = _MapCache(load_map=lambda name: scene)
+    out = []
+    for i in range(start, start + n):
+        out.append(generate_episode(split, i, scene.name, OBJECT_POOLS[objects_split], seed, cfg, cache,
+                                    distractor_types="seen" if objects_split == "seen" else "all"))
+        if progress is not None:
+            progress(i)
+    return out
