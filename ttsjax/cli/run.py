@@ -79,7 +79,7 @@ def cmd_run(args) -> int:
         from ttsjax.policy.vlm.factory import host_proposer
 
         try:
-            host = host_proposer(args, run_dir=out)
+            host = host_proposer(args, run_dir=out, episodes=eps)
         except (ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e)) from None
     ev = EV.Evaluator(config, host_proposer=host)

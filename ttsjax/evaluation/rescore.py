@@ -24,8 +24,22 @@ from ttsjax.world.episodes import SPLITS, load_split
 from ttsjax.world.scene import Geoms
 
 
-def _episodes_by_id(ids, splits) -> dict:
-    """The run's episodes from the split files it names; ids not found there from the split their id names."""
+def _episodes_by_id(ids, splits, config: dict | None = None) -> dict:
+    """The run's episodes: from the episode files of your own its config.json records (checked against their
+    recorded content hashes), else from the split files it names; ids not found there from the split their id
+    names."""
+    from ttsjax.world import sources
+
+    paths = (config or {}).get("world_paths") or {}
+    if sources.rerun_flags(paths):
+        out = {}
+        for f in paths["episode_files"]:
+            out.update({e.episode_id: e for e in sources.read_episodes(f, paths.get("maps_option"))})
+        used = [out[i] for i in ids if i in out]
+        changed = sources.changes(config, {**config, **sources_section(used, paths)})
+        if changed:
+            raise ValueError(f"cannot rescore {config.get('out_dir')}: {'; '.join(changed)}")
+        return out
     out = {}
     for s in splits:
         out.update({e.episode_id: e for e in load_split(s)} if s in SPLITS else {})
@@ -33,6 +47,13 @@ def _episodes_by_id(ids, splits) -> dict:
         if s in SPLITS:
             out.update({e.episode_id: e for e in load_split(s) if e.episode_id not in out})
     return out
+
+
+def sources_section(eps, paths: dict) -> dict:
+    from ttsjax.world import sources
+
+    world, new_paths = sources.record(eps, paths.get("maps_option"))
+    return {"world": world, "world_paths": new_paths}
 
 
 def first_decisions(run_dir) -> dict:
@@ -59,7 +80,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     par = int(config.get("par", eval_cfg.get("p_max", 1)))
     resolution = int(eval_cfg.get("resolution", 16))
     first = first_decisions(run_dir)
-    eps = _episodes_by_id(first["episode_id"], config.get("splits", []))
+    eps = _episodes_by_id(first["episode_id"], config.get("splits", []), config)
     missing = [i for i in first["episode_id"] if i not in eps]
     if missing:
         raise KeyError(f"episodes not found in the split files: {missing[:5]}")

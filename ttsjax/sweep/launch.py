@@ -134,7 +134,8 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
     if group.host:
         from ttsjax.policy.vlm.factory import host_proposer
 
-        host = host_proposer(todo[0].args(), run_dir=sweep.out / todo[0].name)
+        host = host_proposer(todo[0].args(), run_dir=sweep.out / todo[0].name,
+                             episodes=[e for c in todo for e in c.episodes])
         ev = EV.Evaluator(group.config, host_proposer=host)
     else:
         ev = evaluators.get(group.config)

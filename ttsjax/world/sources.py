@@ -84,6 +84,7 @@ def changes(stored: dict, new: dict) -> list[str]:
         flags = rerun_flags(old_p)
         then, now = ", ".join(old_fp) or "the built-in splits", ", ".join(new_fp) or "the built-in splits"
         out.append(f"the run read episodes from {then}" + (f" ({flags})" if flags else "") + f"; this one reads {now}")
+        return out                        # other episodes: their maps differ too, which says nothing more
     else:
         for i, (a, b) in enumerate(zip(old_files, new_files)):
             if a != b:

@@ -7,10 +7,11 @@ from __future__ import annotations
 from pathlib import Path
 
 
-def host_proposer(options, run_dir=None):
+def host_proposer(options, run_dir=None, episodes=None):
     """The `HostProposer` that `options` (anything with the `RunOptions` attributes: an argparse namespace,
     a `RunOptions`) asks for, or None (no vlm: the JAX-native proposer runs). `run_dir`: the run's results
-    folder, where the record goes by default."""
+    folder, where the record goes by default; `episodes`: the run's episodes (those of a file of your own are
+    not found by their id's split)."""
     from ttsjax.policy.vlm.proposer import OpenAIProposer, ReplayProposer
 
     kind = getattr(options, "vlm", None)
@@ -21,7 +22,7 @@ def host_proposer(options, run_dir=None):
     if kind == "replay":
         if not options.replay:
             raise ValueError("--vlm replay needs --replay PATH (a record written with --record)")
-        return ReplayProposer(options.replay, match=options.replay_match)
+        return ReplayProposer(options.replay, match=options.replay_match, episodes=episodes)
     if not options.model:
         raise ValueError("--vlm openai needs --model (the model name the server serves)")
     record, fresh = options.record, False
@@ -33,4 +34,4 @@ def host_proposer(options, run_dir=None):
                           max_retries=options.max_retries, temperature=options.temperature,
                           max_tokens=options.max_tokens, record=record,
                           fresh_record=fresh, image_source=options.image_source,
-                          image_size=options.image_size, safety_notice=notice, seed=seed)
+                          image_size=options.image_size, safety_notice=notice, seed=seed, episodes=episodes)
