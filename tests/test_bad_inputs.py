@@ -1,8 +1,8 @@
 """Bad input, table by table: every row is a command line (or a file in tmp_path plus a command line) that must
 exit 2 with one `ttsjax: error: ...` line naming what is wrong, no traceback, and nothing written.
 
-The CLI runs in-process (`ttsjax.cli.main`); map and episode files reach it as a user's would, through the
-folders `TTSJAX_MAPS_DIR` / `TTSJAX_EPISODES_DIR` name (here `maps.MAPS_DIR` / `episodes.EPISODES_DIR`).
+The CLI runs in-process (`ttsjax.cli.main`); map and episode files reach it as a user's would, through
+`--episodes FILE` and `--maps DIR_OR_FILE`.
 """
 
 import copy
@@ -223,33 +223,30 @@ def test_rescore_and_scene_refuse(tmp_path, capsys):
 # ---- map and episode files ----------------------------------------------------------------------------
 
 @pytest.fixture
-def world(tmp_path, monkeypatch):
-    """(write_map, write_episodes): put a bad map (as ci_ts's first episode's map) or a bad ci_ts episode file
-    where the CLI reads them."""
+def world(tmp_path):
+    """(write_map, write_episodes, flags): a bad map of your own (a copy of ci_ts's first episode's map, named
+    `my_town`) with that episode on it, or a bad episode file, and the flags that read them."""
     episode = E.load_split("ci_ts")[0]
-    map_file = maps.map_info(episode.scene)["file"]
-    real_map = json.loads((maps.MAPS_DIR / map_file).read_text())
-    maps_dir, eps_dir = tmp_path / "maps", tmp_path / "episodes"
+    real_map = json.loads((maps.MAPS_DIR / maps.map_info(episode.scene)["file"]).read_text())
+    real_map["name"] = "my_town"
+    maps_dir = tmp_path / "maps"
     maps_dir.mkdir()
-    eps_dir.mkdir()
-    (maps_dir / "index.json").write_text((maps.MAPS_DIR / "index.json").read_text())
+    eps_file = tmp_path / "mine.jsonl"
+    flags = ["--episodes", str(eps_file), "--maps", str(maps_dir)]
+    (maps_dir / "my_town.json").write_text(json.dumps(real_map))
+    eps_file.write_text(json.dumps({**episode.to_dict(), "scene": "my_town"}) + "\n")
 
     def write_map(mutate):
         d = copy.deepcopy(real_map)
         text = mutate(d)
-        (maps_dir / map_file).write_text(text if isinstance(text, str) else json.dumps(d))
-        monkeypatch.setattr(maps, "MAPS_DIR", maps_dir)
+        (maps_dir / "my_town.json").write_text(text if isinstance(text, str) else json.dumps(d))
 
     def write_episodes(mutate):
-        d = episode.to_dict()
+        d = {**episode.to_dict(), "scene": "my_town"}
         lines = mutate(d)
-        (eps_dir / "ci_ts.jsonl.gz").write_text(lines if isinstance(lines, str) else json.dumps(d) + "\n")
-        monkeypatch.setattr(E, "EPISODES_DIR", eps_dir)
+        eps_file.write_text(lines if isinstance(lines, str) else json.dumps(d) + "\n")
 
-    maps.load_map.cache_clear()
-    yield write_map, write_episodes
-    monkeypatch.undo()
-    maps.load_map.cache_clear()
+    return write_map, write_episodes, flags
 
 
 def geom(d, **fields):
@@ -280,12 +277,14 @@ MAPS = [
 
 @pytest.mark.parametrize("mutate, fragment", MAPS, ids=[m[1][:40] for m in MAPS])
 def test_a_bad_map_file_is_refused_before_anything_is_written(tmp_path, capsys, world, mutate, fragment):
-    write_map, _ = world
+    write_map, _, flags = world
     write_map(mutate)
     out = tmp_path / "run"
-    last = refused(capsys, ["run", "--split", "ci_ts", "--episodes", "1", "--out", str(out), "--quiet"], fragment)
-    assert maps.map_info(E.load_split("ci_ts")[0].scene)["file"] in last     # the message names the file
+    last = refused(capsys, ["run", *flags, "--out", str(out), "--quiet"], fragment)
+    assert "my_town.json" in last     # the message names the file
     assert not out.exists()
+    refused(capsys, ["scene", "export", "0", *flags, "--out", str(tmp_path / "x.xml")], fragment)
+    assert not (tmp_path / "x.xml").exists()
 
 
 def repeat(d):
@@ -303,6 +302,8 @@ EPISODES = [
     (lambda d: d.update(start_yaw="north"), "field 'start_yaw' must be a number, got 'north'"),
     (lambda d: d["target"].update(type="unicorn"), "field 'target.type' = 'unicorn' is not an object type"),
     (lambda d: d.update(scene="atlantis"), "field 'scene' = 'atlantis' is not a known map"),
+    (lambda d: d.update(split="all"), "field 'split' = 'all' is reserved"),
+    (lambda d: d.update(split="a/b"), "field 'split' = 'a/b' is reserved"),
     (lambda d: d.update(distractors=[d["target"]] * 5), "field 'distractors' has 5 objects; at most 4"),
     (lambda d: d.update(reference_length=d["reference_length"] + 10), "does not match the path's length"),
     (lambda d: d.update(difficulty="medium"), "field 'difficulty' = 'medium' is inconsistent"),
@@ -314,10 +315,85 @@ EPISODES = [
 
 @pytest.mark.parametrize("mutate, fragment", EPISODES, ids=[m[1][:40] for m in EPISODES])
 def test_a_bad_episode_file_is_refused_before_anything_is_written(tmp_path, capsys, world, mutate, fragment):
-    _, write_episodes = world
+    _, write_episodes, flags = world
     write_episodes(mutate)
     out = tmp_path / "run"
-    last = refused(capsys, ["run", "--split", "ci_ts", "--out", str(out), "--quiet"], fragment)
-    assert "ci_ts.jsonl.gz" in last
+    last = refused(capsys, ["run", *flags, "--out", str(out), "--quiet"], fragment)
+    assert "mine.jsonl" in last
     assert not out.exists()
-    refused(capsys, ["scene", "list", "ci_ts"], fragment)
+    refused(capsys, ["scene", "list", *flags], fragment)
+    refused(capsys, ["scene", "show", "0", *flags, "--out", str(tmp_path / "x.png")], fragment)
+
+
+# ---- one error path: an unknown split says how to run your own file, an unknown map how to add one -------
+
+def test_an_unknown_split_says_how_to_run_your_own_file_from_every_command(tmp_path, capsys):
+    grid = tmp_path / "g.toml"
+    grid.write_text("[fixed]\nsplit = 'mine.jsonl'\n")
+    out = tmp_path / "out"
+    for argv in (["run", "--split", "mine.jsonl", "--out", str(out)], ["sweep", str(grid), "--out", str(out)],
+                 ["scene", "list", "mine.jsonl"], ["scene", "show", "mine/0", "--out", str(out)],
+                 ["scene", "export", "mine/0", "--out", str(out)]):
+        last = refused(capsys, argv, "unknown split 'mine")
+        assert "valid splits: ts, uo, um" in last and "--episodes FILE.jsonl[.gz]" in last, last
+    assert not out.exists()
+
+
+def test_an_unknown_map_says_how_to_add_one_from_every_command(tmp_path, capsys, world):
+    _, write_episodes, flags = world
+    out = tmp_path / "out"
+    no_maps = flags[:2]                                           # the episode file without its --maps
+    grid = tmp_path / "g.toml"
+    grid.write_text(f"[fixed]\nepisodes_file = '{flags[1]}'\n")
+    for argv in (["run", *no_maps, "--out", str(out)], ["sweep", str(grid), "--out", str(out)],
+                 ["scene", "list", *no_maps], ["scene", "show", "0", *no_maps, "--out", str(out)],
+                 ["scene", "export", "0", *no_maps, "--out", str(out)],
+                 ["episodes", "generate", "--map", "my_town", "--n", "1", "--split-name", "x", "--seed", "0",
+                  "--out", str(tmp_path / "x.jsonl")]):
+        last = refused(capsys, argv, "my_town")
+        assert "is not a known map" in last or "unknown map" in last, last
+        assert "--maps DIR_OR_FILE" in last and "Bring your own world" in last, last
+    assert not out.exists() and not (tmp_path / "x.jsonl").exists()
+    assert cli.main(["scene", "validate", flags[1]]) == 2                                  # validate lists it
+    printed = capsys.readouterr()
+    assert "'my_town' is not a known map" in printed.out and "1 problem in 1 of 1 files" in printed.err
+    with pytest.raises(KeyError, match="--maps DIR_OR_FILE"):
+        maps.load_map("my_town")
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["run", "--maps", "somewhere"], "--maps gives the maps of an episode file of your own"),
+    (["run", "--episodes", "nope.jsonl"], "nope.jsonl: no such episode file"),
+    (["run", "--episodes", "{eps}", "--maps", "{tmp}/none"], "none: no such map folder or file"),
+    (["run", "--episodes", "{eps}", "--maps", "{maps}", "--split", "ts"],
+     "holds no episode of split 'ts'; its splits (the episodes' field 'split'): ci_ts"),
+    (["scene", "list", "--maps", "{maps}"], "--maps gives the maps of an episode file of your own"),
+    (["scene", "show", "3", "--episodes", "{eps}", "--maps", "{maps}", "--out", "{tmp}/x.png"],
+     "episode index 3 is out of range"),
+    (["scene", "export", "zz", "--episodes", "{eps}", "--maps", "{maps}", "--out", "{tmp}/x.xml"],
+     "'zz' is neither an index (0..0) nor an episode id"),
+    (["episodes", "generate", "--map", "park_0", "--n", "1", "--split-name", "all", "--seed", "0", "--out",
+      "{tmp}/x.jsonl"], "--split-name 'all'"),
+    (["episodes", "generate", "--map", "park_0", "--n", "1", "--split-name", "x", "--seed", "0", "--out",
+      "{tmp}/x.txt"], "an episode file ends in .jsonl or .jsonl.gz"),
+    (["episodes", "generate", "--map", "park_0", "--n", "1", "--split-name", "x", "--seed", "-1", "--out",
+      "{tmp}/x.jsonl"], "--seed must be in [0, 4294967295]"),
+    (["episodes", "generate", "--map", "{tmp}/maps/my_town.json", "--maps", "{maps}", "--n", "1",
+      "--split-name", "x", "--seed", "0", "--out", "{tmp}/x.jsonl"], "--map names a file: leave --maps out"),
+    (["episodes", "generate", "--map", "park_0", "--n", "0", "--split-name", "x", "--seed", "0", "--out",
+      "{tmp}/x.jsonl"], "argument --n: expected a positive integer, got 0"),
+])
+def test_own_files_refused(tmp_path, capsys, world, argv, fragment):
+    _, _, flags = world
+    subs = {"{eps}": flags[1], "{maps}": flags[3], "{tmp}": str(tmp_path)}
+    for k, v in subs.items():
+        argv = [a.replace(k, v) for a in argv]
+    refused(capsys, argv, fragment)
+    assert not (tmp_path / "x.jsonl").exists() and not (tmp_path / "x.png").exists()
+
+
+def test_a_user_map_may_not_take_a_committed_maps_name(tmp_path, capsys, world):
+    write_map, _, flags = world
+    write_map(lambda d: d.update(name="park_0"))
+    last = refused(capsys, ["scene", "list", *flags], "map 'park_0' has the name of a committed map")
+    assert "my_town.json" in last and "give yours another name" in last

@@ -159,8 +159,8 @@ def test_save_load_roundtrip_is_byte_identical(tmp_path):
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_unknown_split_lists_the_valid_ones():
-    with pytest.raises(KeyError, match="valid splits: .*'ts'.*'ci_um'"):
+def test_unknown_split_lists_the_valid_ones_and_says_how_to_run_a_file():
+    with pytest.raises(KeyError, match="valid splits: ts, .*ci_um; to run episodes of your own.*--episodes FILE"):
         E.load_split("tss")
 
 
