@@ -1,4 +1,7 @@
-"""Procedural cities, the committed maps and their registry, and malformed scene files."""
+"""Procedural cities, the committed maps and their registry, and malformed scene files.
+
+The per-map tests are about the committed maps: they iterate over the committed registry (`scenes/maps/
+index.json`) only. Maps of your own are checked by `ttsjax scene validate` (tests/test_own_world.py)."""
 
 import json
 import math
@@ -11,7 +14,7 @@ from scipy import ndimage
 from ttsjax.world import citygen, maps
 from ttsjax.world import scene as sc
 
-ALL_MAPS = maps.list_maps()
+ALL_MAPS = maps.committed().names()          # the committed registry, whatever else a user has
 PROCEDURAL = [n for n in ALL_MAPS if maps.map_info(n)["style"] in citygen.STYLES]
 
 
@@ -81,7 +84,7 @@ def test_committed_map(name):
     if scene.style in citygen.STYLES:
         assert 300 <= len(g) <= 1500
         assert set(citygen.STYLE_CATEGORIES[scene.style]) <= present
-    else:
+    elif scene.style.startswith("osm_"):        # footprints of real buildings only (ttsjax.world.osm)
         assert present == {"building"}
 
 
