@@ -2,6 +2,7 @@
 
   app.py      build_parser, main          common.py   CliError, setup_jax, small argument parsers
   run.py      `ttsjax run` (flags from RunOptions)   sweep.py   `ttsjax sweep`   rescore.py   `ttsjax rescore`
+  scene.py    `ttsjax scene list|show|export|validate`   episodes.py   `ttsjax episodes generate`
 """
 
 from ttsjax.cli.app import main
