@@ -299,6 +299,13 @@ def test_the_record_names_the_file_that_changed(tmp_path):
         f"episode file {tmp_path / 'e.jsonl'} changed since the run began: sha256 {world['episode_files'][0][:12]}... "
         f"then, {new['world']['episode_files'][0][:12]}... now"]
     assert sources.changes({}, new) == []                      # a config.json from before the record
+    (tmp_path / "e.jsonl").write_text(json.dumps(_street("e0")) + "\n")
+    (tmp_path / "m" / "t.json").write_text(json.dumps({**TOWN, "source": "edited"}))
+    new = dict(zip(("world", "world_paths"), sources.record(sources.read_episodes(tmp_path / "e.jsonl", tmp_path / "m"),
+                                                            tmp_path / "m")))
+    assert sources.changes(old, new) == [
+        f"map 'grid_town' in {tmp_path / 'm' / 't.json'} changed since the run began: sha256 "
+        f"{world['maps']['grid_town'][:12]}... then, {new['world']['maps']['grid_town'][:12]}... now"]
 
 
 def test_a_sweep_grid_reads_an_episode_file(tmp_path, capsys):
