@@ -17,11 +17,13 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="evaluate episodes (default: the ci subsets, surrogate VLM, Par 3 Ser 2)",
                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     opts = [o for o in OPTIONS.values() if o.cli and o.group is None]
-    add_option_arguments(p, [o for o in opts if o.name != "episodes"])
+    at = [o.name for o in opts].index("episodes")      # --episodes takes a count or a file: its own action
+    add_option_arguments(p, opts[:at])
     p.add_argument("--episodes", action=EpisodesArgument, default=None, metavar="N|FILE",
                    help="N: the first N episodes of each split; FILE: an episode file of your own (.jsonl or "
                         ".jsonl.gz, docs/formats.md, 'Bring your own world'), with --maps for maps of your own; "
                         "give it twice for both (--episodes FILE --episodes N)")
+    add_option_arguments(p, opts[at + 1:])
     p.add_argument("--detector-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a knob of the baseline stop detector (repeatable): px50, px_scale, vis_power, sim_power, "
                         "resolution, max_box_w, max_box_h (docs/protocol.md)")

@@ -158,6 +158,8 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
             rc.update({"settings": c.settings,
                        "sweep": {"name": sweep.name, "configuration": c.name, "index": c.index,
                                  "group": group.id, "out_dir": str(sweep.out)}})
+            if changed := runspec.resume_problems(folder, rc):       # an episode or map file, named
+                raise R.ConfigMismatchError(f"refusing to resume {folder}: {'; '.join(changed)}")
             writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0,
                                       metric_names=metric_names(group.config))
             done = writers[ci].done_episode_ids()
