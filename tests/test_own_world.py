@@ -216,6 +216,8 @@ def test_validate_finds_each_planted_problem_at_once(tmp_path, capsys):
     assert captured.err.strip() == f"ttsjax: error: {len(PLANTED) + 2} problems in 2 of 3 files"
     assert cli.main(["scene", "validate", files[0]]) == 0
     assert "1 file: no problem found" in capsys.readouterr().out
+    assert cli.main(["scene", "validate", str(tmp_path)]) == 2              # a folder: the files in it
+    assert capsys.readouterr().out.strip().splitlines() == lines
 
 
 def test_a_planted_map_problem_is_also_refused_on_load(tmp_path):

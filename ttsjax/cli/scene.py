@@ -228,7 +228,8 @@ def add_scene_commands(subparsers) -> argparse.ArgumentParser:
                                    ".jsonl.gz): format errors, starts and objects inside geoms, reference paths "
                                    "that collide or end out of sight of the target. Every problem is printed; "
                                    "exit 2 if any.")
-    q.add_argument("files", nargs="+", metavar="FILE", help="map, map index or episode files")
+    q.add_argument("files", nargs="+", metavar="FILE", help="map, map index or episode files (a folder: its index "
+                                                         "or map files, and its episode files)")
     q.add_argument("--maps", default=None, metavar="DIR_OR_FILE",
                    help="maps the episode files fly in (besides maps among FILE and the committed ones)")
     q.set_defaults(func=cmd_validate)

@@ -118,6 +118,7 @@ class Geoms:
 
     @staticmethod
     def concatenate(parts: Sequence["Geoms"]) -> "Geoms":
+        """One set of the geoms of `parts`, in order (e.g. a map's geoms and an episode's `object_geoms()`)."""
         parts = [p for p in parts if len(p)]
         if not parts:
             return Geoms.empty()

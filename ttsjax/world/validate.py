@@ -1,7 +1,8 @@
 """Check map and episode files a user wrote, reporting every problem at once (`ttsjax scene validate`).
 
 `problems(paths, maps=None)` reads each file by its kind (a `.json` scene file or map index, a `.jsonl` /
-`.jsonl.gz` episode file) and returns one message per problem, each naming the file, the geom or line, the
+`.jsonl.gz` episode file; a folder: its index or its map files, and its episode files) and returns one message
+per problem, each naming the file, the geom or line, the
 field and the problem:
 
 - format errors: everything `load_scene` / `load_episodes` would refuse, but all of them (every geom of a map;
@@ -162,7 +163,7 @@ def episode_file_problems(path: Path, scenes: dict) -> list[str]:
 def problems(paths, maps=None) -> list[str]:
     """Every problem of the files `paths` (maps and map indexes first, then episode files, which may fly in
     the maps given here, in `maps` (a folder or file of maps) or the committed maps)."""
-    paths = [Path(p) for p in paths]
+    paths = [q for p in map(Path, paths) for q in (_folder_files(p) if p.is_dir() else [p])]
     out = []
     scenes: dict = {name: (lambda name=name: M.load_map(name)) for name in M.list_maps()}
     if maps is not None:
@@ -191,6 +192,14 @@ def problems(paths, maps=None) -> list[str]:
         if kind_of(p) == "episodes":
             out += episode_file_problems(p, scenes)
     return out
+
+
+def _folder_files(folder: Path) -> list[Path]:
+    """A folder given as a FILE: its map index, or else its map files, then its episode files."""
+    files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    index = [p for p in files if p.name == "index.json"]
+    return index + [p for p in files if kind_of(p) == "episodes"] if index else [
+        p for p in files if kind_of(p) in ("map", "episodes")]
 
 
 def _name_of(path: Path) -> str | None:
