@@ -134,7 +134,8 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
     if group.host:
         from ttsjax.policy.vlm.factory import host_proposer
 
-        host = host_proposer(todo[0].args(), run_dir=sweep.out / todo[0].name)
+        host = host_proposer(todo[0].args(), run_dir=sweep.out / todo[0].name,
+                             episodes=[e for c in todo for e in c.episodes])
         ev = EV.Evaluator(group.config, host_proposer=host)
     else:
         ev = evaluators.get(group.config)
@@ -145,7 +146,7 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         # program as an uninterrupted run); only the missing episodes of unfinished ones are queued
         members = group.configs if not group.host else todo
         params = [runspec.eval_params(ev, c.args()) for c in members]
-        union: dict[tuple, int] = {}          # (split, episode id) -> position in `episodes`
+        union: dict[tuple, int] = {}          # (file, map file, split, id) -> position in `episodes`
         episodes: list = []
         remaining, items = {}, []
         for ci, c in enumerate(members):
@@ -157,13 +158,15 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
             rc.update({"settings": c.settings,
                        "sweep": {"name": sweep.name, "configuration": c.name, "index": c.index,
                                  "group": group.id, "out_dir": str(sweep.out)}})
+            if changed := runspec.resume_problems(folder, rc):       # an episode or map file, named
+                raise R.ConfigMismatchError(f"refusing to resume {folder}: {'; '.join(changed)}")
             writers[ci] = R.RunWriter(folder, rc, resume=True, ignore_keys=RESUME_IGNORED, consolidate_every=0,
                                       metric_names=metric_names(group.config))
             done = writers[ci].done_episode_ids()
             for k, e in enumerate(c.episodes):  # random stream: the position in its run, as `ttsjax run` has it
                 if e.episode_id in done:
                     continue
-                u = union.setdefault((e.split, e.episode_id), len(episodes))
+                u = union.setdefault((e.source, e.map_file, e.split, e.episode_id), len(episodes))
                 if u == len(episodes):
                     episodes.append(e)
                 items.append((u, ci, k))
