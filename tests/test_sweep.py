@@ -141,6 +141,17 @@ INVALID = [
     ("name = 'a b'\n", "name must be"),
     ("[fixed]\npar = 3\npar = 4\n", "cannot parse as TOML"),
     ("[fixed\n", "cannot parse as TOML"),
+    # detector.<field>: the DetectorParams knobs, ranges from their metadata (as `--detector-param`)
+    ("[fixed]\ndetector.px50 = -1.0\n", "fixed.detector.px50: detector.px50 must be positive, got -1.0"),
+    ("[grid]\ndetector.max_box_w = [0.5, 1.5]\n",
+     "grid.detector.max_box_w[1]: detector.max_box_w must be in (0, 1], got 1.5"),
+    ("[fixed]\ndetector.vis_power = nan\n", "fixed.detector.vis_power: expected a finite number, got nan"),
+    ("[fixed]\ndetector.px50 = 'big'\n", "fixed.detector.px50: expected a finite number, got 'big' (a string)"),
+    ("[fixed]\ndetector.px_scal = 0.4\n", "unknown key 'detector.px_scal'; did you mean detector.px_scale?"),
+    ("[fixed]\ndetector.xyz = 1.0\n", "unknown key 'detector.xyz'; DetectorParams fields: px50, px_scale, "),
+    ("[fixed]\ndetector.detect_prob = 0.5\n", "unknown key 'detector.detect_prob'; did you mean detect_prob?"),
+    ("[fixed]\nprotocol = 'legacy'\n[grid]\ndetector.px50 = [8.0, 32.0]\n",
+     "detector.px50: knobs of the baseline stop detector; they need detector='baseline'"),
 ]
 
 
@@ -310,6 +321,27 @@ def test_the_cli_runs_resumes_and_dry_runs(tmp_path, capsys, monkeypatch, full):
     assert json.loads((out / "sweep.json").read_text())["complete"]
 
 
+DETECTOR_ERRORS = [
+    ("[grid]\ndetector.px50 = [16.0, 0.0]\n", "grid.detector.px50[1]: detector.px50 must be positive, got 0.0"),
+    ("[fixed]\ndetector.max_box_h = 2.0\n", "fixed.detector.max_box_h: detector.max_box_h must be in (0, 1], got 2.0"),
+    ("[fixed]\ndetector.sim_power = nan\n", "fixed.detector.sim_power: expected a finite number, got nan (a number)"),
+    ("[fixed]\ndetector.sim_power = true\n",
+     "fixed.detector.sim_power: expected a finite number, got True (a boolean)"),
+    ("[fixed]\ndetector.xyz = 1.0\n", "fixed: unknown key 'detector.xyz'; DetectorParams fields: px50, px_scale, "
+     "vis_power, sim_power, resolution, max_box_w, max_box_h"),
+]
+
+
+@pytest.mark.parametrize("text,message", DETECTOR_ERRORS, ids=[m.split(":")[-1] for _, m in DETECTOR_ERRORS])
+def test_a_bad_detector_key_is_one_error_line_and_nothing_is_written(tmp_path, capsys, monkeypatch, text, message):
+    monkeypatch.setattr(EV.Evaluator, "run_many", lambda *a, **k: pytest.fail("an invalid grid ran"))
+    grid = write(tmp_path, FIXED + text if text.startswith("[grid]") else text)
+    assert cli.main(["sweep", str(grid), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"ttsjax: error: {grid}: invalid grid: {message}\n" and not captured.out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["grid.toml"]
+
+
 def test_a_folder_that_is_not_a_sweep_is_refused_before_anything_is_written(tmp_path, capsys):
     grid = write(tmp_path, GRID)
     mine = tmp_path / "mine"
@@ -335,3 +367,23 @@ def test_a_configuration_folder_holding_other_files_is_refused(tmp_path, full):
     (folder / "decisions.parquet").write_text("stray")
     with pytest.raises(S.SweepMismatchError, match="decisions.parquet is not a run's file"):
         S.plan(S.load_sweep(grid), out)
+
+
+@pytest.mark.parametrize("varied, name", [
+    ({"surrogate.anchor": 1e6}, "c003_anchor1e06"), ({"detector.px50": 1e-6}, "c003_px501e-06"),
+    ({"alpha": 2.5, "safety": "corridor"}, "c003_alpha2.5_safety-corridor")])
+def test_configuration_folder_names_keep_the_sign_of_an_exponent(varied, name):
+    assert S.config_name(3, varied) == name     # "1e+06" once became "1e-06" through the sanitising
+
+
+def test_a_closed_standard_output_ends_the_command_quietly(tmp_path):
+    """`ttsjax sweep GRID --dry-run | head`: the reader goes away before the plan is printed; no traceback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    grid = Path(__file__).resolve().parents[1] / "experiments" / "grids" / "example.toml"
+    p = subprocess.Popen([sys.executable, "-m", "ttsjax.cli", "sweep", str(grid), "--dry-run", "--out",
+                          str(tmp_path / "out")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()                                   # before the child has imported anything
+    err = p.stderr.read().decode()
+    assert p.wait() == 1 and "Traceback" not in err and "BrokenPipe" not in err, err

@@ -175,8 +175,9 @@ class Evaluator:
         """Many configurations in one compiled program: `items` is a sequence of (episode position, config
         index into `params`, random-stream index: used under `streams="legacy"` only, "crn" keys an episode by
         its id); the default is every configuration on every episode, configuration-major, the stream index
-        being the episode position (common random numbers either way: every configuration sees the same draws). Slots are filled from `items` in order, and each slot runs its
-        own configuration (per-slot parameters). Yields (config index, EpisodeRecords, decisions table) for
+        being the episode position (common random numbers either way: every configuration sees the same
+        draws). Slots are filled from `items` in order, and each slot runs its own configuration (per-slot
+        parameters). Yields (config index, EpisodeRecords, decisions table) for
         the items finished since the last yield, every `flush_every` (default batch_size) items. The host side
         (staging, one jitted refill per decision, the tail under `EvalConfig.tail`) is
         `ttsjax.evaluation.batching.batch_slots`; afterwards `self.stats` holds its host time per stage
