@@ -57,7 +57,8 @@ STOP_VIEWS = (0, 4)  # front, down
 
 def first_hit_owner(geoms, owner, origin, point):
     """Owner id of the first geom hit by the ray origin -> point (-2 for the ground, -3 for nothing before
-    the point). geoms: `collision.DeviceGeoms` (G); owner (G,) int32."""
+    the point). geoms: `collision.DeviceGeoms` (G); owner (G,) int32. Every geom is tested (the reference
+    of the culled `object_views`)."""
     d = point - origin
     dist = jnp.linalg.norm(d)
     u = d / jnp.maximum(dist, 1e-6)
@@ -65,11 +66,20 @@ def first_hit_owner(geoms, owner, origin, point):
     o_local = jnp.einsum("gj,gji->gi", rel, geoms.mat)
     d_local = jnp.einsum("j,gji->gi", u, geoms.mat)
     t = jnp.where(geoms.valid, ray_distance(geoms.type, geoms.size, o_local, d_local), jnp.inf)
-    t_ground = jnp.where(u[2] < 0, -origin[2] / jnp.minimum(u[2], -1e-9), jnp.inf)
     best = jnp.argmin(t)
-    t_best = t[best]
+    return _hit_owner(t[best], owner[best], _ground_hit(origin, u), dist)
+
+
+def _ground_hit(origin, u):
+    """Distance along origin + t u (u (..., 3)) to the ground plane z = 0, inf if the ray does not descend."""
+    return jnp.where(u[..., 2] < 0, -origin[..., 2] / jnp.minimum(u[..., 2], -1e-9), jnp.inf)
+
+
+def _hit_owner(t_best, owner_best, t_ground, dist):
+    """`first_hit_owner`'s answer from the nearest geom hit (t_best, its owner), the ground's t and the
+    distance to the point."""
     beyond = jnp.minimum(t_best, t_ground) > dist + 1e-3
-    return jnp.where(beyond, -3, jnp.where(t_ground < t_best, -2, owner[best]))
+    return jnp.where(beyond, -3, jnp.where(t_ground < t_best, -2, owner_best))
 
 
 def sees_object(geoms, owner, object_id, centre, position, cam_pos, cam_mat, fovy, resolution: int,
@@ -183,13 +193,17 @@ class BaselineDetection:
 
 def surface_distance(geoms, origin, u, max_depth=NO_HIT_DEPTH):
     """Distance along the unit ray origin + t u to the first surface it meets (any geom or the ground plane
-    z = 0), `max_depth` if none is met within it: what a depth image's pixel on that ray reads."""
+    z = 0), `max_depth` if none is met within it: what a depth image's pixel on that ray reads. Every geom is
+    tested (the reference of the culled `object_views`)."""
     rel = origin - geoms.pos
     o_local = jnp.einsum("gj,gji->gi", rel, geoms.mat)
     d_local = jnp.einsum("j,gji->gi", u, geoms.mat)
     t = jnp.where(geoms.valid, ray_distance(geoms.type, geoms.size, o_local, d_local), jnp.inf)
-    t_ground = jnp.where(u[2] < 0, -origin[2] / jnp.minimum(u[2], -1e-9), jnp.inf)
-    return jnp.minimum(jnp.minimum(jnp.min(t), t_ground), max_depth)
+    return _surface(jnp.min(t), _ground_hit(origin, u), max_depth)
+
+
+def _surface(t_best, t_ground, max_depth):
+    return jnp.minimum(jnp.minimum(t_best, t_ground), max_depth)
 
 
 def _in_view(point, cam_pos, cam_mat):
@@ -202,26 +216,31 @@ def _in_view(point, cam_pos, cam_mat):
     return (fwd > 1e-6) & (jnp.abs(local[0] / safe) <= t) & (jnp.abs(local[1] / safe) <= t)
 
 
-def object_view(geoms, owner, object_id, points, points_valid, size, centre, cam_pos, cam_mat, down, peak,
-                params: DetectorParams, stop_range) -> ObjectView:
-    """One object (`object_id` in `owner`) in one view (camera cam_pos (3,), cam_mat (3, 3); `down` True for
-    the down view): rules 1-5 of the module docstring; `peak` the probability before the size and
-    visibility factors (detect_prob, or false_stop_prob * similarity ** sim_power)."""
-    res = params.resolution
-    f = res / (2 * jnp.tan(jnp.deg2rad(FOV_DEG) / 2))
-    inside = jax.vmap(lambda q: _in_view(q, cam_pos, cam_mat))(points)
-    own = jax.vmap(lambda q: first_hit_owner(geoms, owner, cam_pos, q) == object_id)(points)
+def _visible_points(points, points_valid, inside, own):
+    """Rule 1 and the box centre's world point: (visible count, visible fraction, centroid of the visible
+    points). inside, own (S,): the point is in the view, its ray first meets the object."""
     vis = points_valid & inside & own
     n_vis = jnp.sum(vis)
     visible = n_vis / jnp.maximum(jnp.sum(points_valid), 1)
+    centroid = jnp.sum(jnp.where(vis[:, None], points, 0.0), 0) / jnp.maximum(n_vis, 1)
+    return n_vis, visible, centroid
+
+
+def _centre_ray(centroid, cam_pos):
+    """Unit direction (..., 3) of the box centre's pixel ray."""
+    ray = centroid - cam_pos
+    return ray / jnp.maximum(jnp.linalg.norm(ray, axis=-1, keepdims=True), 1e-6)
+
+
+def _view_verdict(n_vis, visible, centre_depth, size, centre, cam_pos, down, peak, params: DetectorParams,
+                  stop_range) -> ObjectView:
+    """Rules 2-5 from the visible points and the depth read at the box centre."""
+    res = params.resolution
+    f = res / (2 * jnp.tan(jnp.deg2rad(FOV_DEG) / 2))
     d = jnp.maximum(jnp.linalg.norm(centre - cam_pos), 1e-3)
     box_w = f * size[0] / d
     box_h = jnp.where(down, f * size[0], f * size[1]) / d
     kept = (n_vis > 0) & ~((box_w > params.max_box_w * res) | (box_h > params.max_box_h * res))
-    centroid = jnp.sum(jnp.where(vis[:, None], points, 0.0), 0) / jnp.maximum(n_vis, 1)
-    ray = centroid - cam_pos
-    u = ray / jnp.maximum(jnp.linalg.norm(ray), 1e-6)
-    centre_depth = surface_distance(geoms, cam_pos, u)
     px = jnp.maximum(jnp.maximum(box_w, box_h), 1e-6)
     size_factor = jax.nn.sigmoid((jnp.log(px) - jnp.log(params.px50)) / params.px_scale)
     prob = peak * size_factor * visible ** params.vis_power
@@ -229,11 +248,142 @@ def object_view(geoms, owner, object_id, points, points_valid, size, centre, cam
     return ObjectView(visible=visible, box_w=box_w, box_h=box_h, kept=kept, centre_depth=centre_depth, prob=prob)
 
 
+def object_view(geoms, owner, object_id, points, points_valid, size, centre, cam_pos, cam_mat, down, peak,
+                params: DetectorParams, stop_range) -> ObjectView:
+    """One object (`object_id` in `owner`) in one view (camera cam_pos (3,), cam_mat (3, 3); `down` True for
+    the down view): rules 1-5 of the module docstring; `peak` the probability before the size and
+    visibility factors (detect_prob, or false_stop_prob * similarity ** sim_power). Every ray is tested
+    against every geom: the reference of `object_views` (the detector's culled form, the same answers)."""
+    inside = jax.vmap(lambda q: _in_view(q, cam_pos, cam_mat))(points)
+    own = jax.vmap(lambda q: first_hit_owner(geoms, owner, cam_pos, q) == object_id)(points)
+    n_vis, visible, centroid = _visible_points(points, points_valid, inside, own)
+    centre_depth = surface_distance(geoms, cam_pos, _centre_ray(centroid, cam_pos))
+    return _view_verdict(n_vis, visible, centre_depth, size, centre, cam_pos, down, peak, params, stop_range)
+
+
+# ---- the culled ray tests of `object_views` ----------------------------------------------------------------------
+# A ray's answer depends only on the geoms it can hit within its reach: a point ray (camera -> sample point)
+# reads the nearest hit only when it is nearer than the point (+ 1e-3 m), the box centre's ray reads it only
+# up to NO_HIT_DEPTH. A geom whose bounding sphere does not meet that segment (with a float32 margin) cannot
+# be that hit, so dropping it changes no answer: the nearest hit, when it matters, is among the kept geoms,
+# and among equally near ones the lowest index still wins (candidates are taken in index order).
+POINT_CHUNK = 16    # candidates per (object, view) group and pass of the point rays (measured: 9 on average)
+CENTRE_CHUNK = 8    # candidates per box-centre ray and pass (measured: 3 on average, 10 at most)
+
+
+def _meets_segment(rel, bound, axis, reach):
+    """(..., G) whether spheres (centres rel (..., G, 3) relative to the segment's start, radii bound (..., G))
+    can meet the segment {s axis : 0 <= s <= reach} (axis (..., 3), any length; reach (...)). Conservative:
+    a margin of 1e-3 (1 + |rel|) m covers float32 rounding, as the depth caster's culling. Written per
+    component (no reduction over the 3-vectors), so XLA fuses it into one elementwise loop."""
+    rx, ry, rz = rel[..., 0], rel[..., 1], rel[..., 2]
+    ax, ay, az = (axis[..., i, None] for i in range(3))
+    aa = ax * ax + ay * ay + az * az
+    s = jnp.clip((rx * ax + ry * ay + rz * az) / jnp.maximum(aa, 1e-30), 0.0, reach[..., None])
+    gx, gy, gz = rx - s * ax, ry - s * ay, rz - s * az
+    tol = bound + 1e-3 * (1.0 + jnp.sqrt(rx * rx + ry * ry + rz * rz))
+    return gx * gx + gy * gy + gz * gz <= tol * tol
+
+
+def _nearest_hits(geoms, origin, u, active, cand, chunk: int):
+    """Nearest geom hit of rays in L groups: origin (L, 3), directions u (L, R, 3), active (L, R) (an inactive
+    ray's answer is not used), cand (L, G) the geoms each group's rays can need. Returns (t (L, R), index
+    (L, R)): the least distance over the group's candidates (inf if none) and its geom, the lowest index
+    among equal distances. Candidates are taken `chunk` at a time per group, lowest index first, in passes
+    until every group's are done; t is computed as `first_hit_owner` / `surface_distance` compute it."""
+    g = geoms.count
+    n_groups, n_rays = u.shape[:2]
+    k = min(chunk, g)
+    iota = jnp.arange(g, dtype=jnp.float32)                 # exact: g < 2**24
+    cand = cand & jnp.any(active, axis=1, keepdims=True)    # a group without an active ray needs no tests
+    count = jnp.sum(cand, axis=1)
+    t0 = jnp.full((n_groups, n_rays), jnp.inf, jnp.float32)
+    i0 = jnp.zeros((n_groups, n_rays), jnp.int32)
+
+    def cond(carry):
+        p = carry[0]
+        return p * k < jnp.max(count)
+
+    def body(carry):
+        p, last, best_t, best_i = carry
+        key = jnp.where(cand & (iota > last[:, None]), -iota, -jnp.inf)
+        idx = jax.lax.top_k(key, k)[1]                      # the group's next k candidates, lowest index first
+        used = jnp.take_along_axis(key, idx, axis=1) > -jnp.inf   # (not top_k's values: XLA:CPU then sorts)
+        sub = jax.tree.map(lambda a: a[idx], geoms)         # (L, k, ...)
+        rel = origin[:, None] - sub.pos
+        o_local = jnp.einsum("lkj,lkji->lki", rel, sub.mat)
+        d_local = jnp.einsum("lrj,lkji->lrki", u, sub.mat)
+        t = ray_distance(sub.type[:, None], sub.size[:, None], o_local[:, None], d_local)   # (L, R, k)
+        t = jnp.where((sub.valid & used)[:, None], t, jnp.inf)
+        j = jnp.argmin(t, axis=-1)
+        tj = jnp.take_along_axis(t, j[..., None], axis=-1)[..., 0]
+        better = tj < best_t                                # ties: the earlier pass's (lower) index stays
+        best_i = jnp.where(better, jnp.take_along_axis(jnp.broadcast_to(idx[:, None], t.shape), j[..., None],
+                                                       axis=-1)[..., 0], best_i)
+        # the last candidate taken (a reduction, not idx[:, -1]: a slice of top_k's output past its start makes
+        # XLA:CPU sort the whole row instead of its top-k kernel); a group with a free slot is done
+        last = jnp.where(used[:, -1], jnp.max(jnp.where(used, idx, -1), axis=1).astype(jnp.float32), jnp.float32(g))
+        return p + 1, last, jnp.minimum(best_t, tj), best_i
+
+    init = (jnp.int32(0), jnp.full(n_groups, -1.0, jnp.float32), t0, i0)
+    _, _, best_t, best_i = jax.lax.while_loop(cond, body, init)
+    return best_t, best_i
+
+
+def object_views(geoms, owner, objs: DetectorObjects, cam_pos, cam_mat, down, peak, params: DetectorParams,
+                 stop_range, point_chunk: int = POINT_CHUNK, centre_chunk: int = CENTRE_CHUNK) -> ObjectView:
+    """`object_view` of every object (N) in every view (V: cam_pos (V, 3), cam_mat (V, 3, 3), down (V,);
+    peak (N,)), fields (N, V), with culled ray tests: the same answers as `object_view` (the point rays'
+    owners exactly, the centre depth as computed there), at a small part of the work.
+
+    Culling (exact, see above): the point rays of one (object, view) lie within `spread` (the largest distance
+    of a valid point from the object's centre) + 1e-3 m of the segment from the camera to the object's
+    centre, so a geom whose bounding sphere is farther than that from it cannot be hit before any of its
+    points; only points inside the view need a ray (the others are not visible whatever they hit). Each box
+    centre ray keeps the geoms whose bounding sphere meets its first NO_HIT_DEPTH metres. `point_chunk` /
+    `centre_chunk` (static) set the candidates per pass; they change only the work."""
+    n = objs.points.shape[0]
+    ids = jnp.arange(n)
+    per_view = lambda f: jax.vmap(jax.vmap(f, in_axes=(None, 0, 0)), in_axes=(0, None, None))  # noqa: E731
+    inside = per_view(lambda pts, c, m: jax.vmap(lambda q: _in_view(q, c, m))(pts))(objs.points, cam_pos,
+                                                                                     cam_mat)     # (N, V, S)
+    active = objs.points_valid[:, None] & inside
+    d = objs.points[:, None] - cam_pos[None, :, None]                                            # (N, V, S, 3)
+    dist = jnp.linalg.norm(d, axis=-1)
+    u = d / jnp.maximum(dist, 1e-6)[..., None]
+    spread = jnp.max(jnp.where(objs.points_valid, jnp.linalg.norm(objs.points - objs.centre[:, None], axis=-1),
+                               0.0), axis=-1)                                                    # (N,)
+    rel = geoms.pos[None] - cam_pos[:, None]                                                     # (V, G, 3)
+    axis = objs.centre[:, None] - cam_pos[None]                                                  # (N, V, 3)
+    near_axis = _meets_segment(rel[None], geoms.radius + spread[:, None, None] + 1e-3, axis,
+                               jnp.ones(axis.shape[:2]))
+    cand = geoms.valid & near_axis                                                               # (N, V, G)
+    v, s, g = cam_pos.shape[0], objs.points.shape[1], geoms.count
+    origin = jnp.broadcast_to(cam_pos[None], (n, v, 3)).reshape(n * v, 3)
+    t_best, best = _nearest_hits(geoms, origin, u.reshape(n * v, s, 3), active.reshape(n * v, s),
+                                 cand.reshape(n * v, g), point_chunk)
+    t_best, best = t_best.reshape(n, v, s), best.reshape(n, v, s)
+    t_ground = _ground_hit(cam_pos[None, :, None], u)
+    own = _hit_owner(t_best, owner[best], t_ground, dist) == ids[:, None, None]
+    n_vis, visible, centroid = jax.vmap(jax.vmap(_visible_points, in_axes=(None, None, 0, 0)))(
+        objs.points, objs.points_valid, inside, own)                                             # (N, V), (N, V, 3)
+    uc = _centre_ray(centroid, cam_pos[None])                                                    # (N, V, 3)
+    reach = jnp.full((n, v), NO_HIT_DEPTH, jnp.float32)
+    cand = geoms.valid & _meets_segment(rel[None], jnp.broadcast_to(geoms.radius, (n, v, g)), uc, reach)
+    t_centre, _ = _nearest_hits(geoms, origin, uc.reshape(n * v, 1, 3), jnp.ones((n * v, 1), bool),
+                                cand.reshape(n * v, g), centre_chunk)
+    centre_depth = _surface(t_centre.reshape(n, v), _ground_hit(cam_pos[None], uc), NO_HIT_DEPTH)
+    verdict = jax.vmap(jax.vmap(_view_verdict, in_axes=(0, 0, 0, None, None, 0, 0, None, None, None)),
+                       in_axes=(0, 0, 0, 0, 0, None, None, 0, None, None))
+    return verdict(n_vis, visible, centre_depth, objs.size, objs.centre, cam_pos, down, peak, params, stop_range)
+
+
 def detect_baseline(key, geoms, owner, objs: DetectorObjects, cam_pos, cam_mat, detect_prob, false_stop_prob,
-                    params: DetectorParams, stop_range) -> BaselineDetection:
+                    params: DetectorParams, stop_range, culled: bool = True) -> BaselineDetection:
     """The "baseline" detector for one episode at one position (cam_pos (5, 3), cam_mat (5, 3, 3): the five
     views of `depth.camera_frames`; the stop views `STOP_VIEWS` are used). One uniform per (object, view)
-    from `key`; see the module docstring."""
+    from `key`; see the module docstring. culled=False tests every ray against every geom (`object_view`:
+    the reference of the culled `object_views`; the same answers)."""
     views = jnp.array(STOP_VIEWS)
     down = views == 4
     n = objs.points.shape[0]
@@ -244,7 +394,10 @@ def detect_baseline(key, geoms, owner, objs: DetectorObjects, cam_pos, cam_mat, 
         return jax.vmap(lambda c, m, dn: object_view(geoms, owner, i, pts, pv, size, centre, c, m, dn, pk, params,
                                                      stop_range))(cam_pos[views], cam_mat[views], down)
 
-    ov = jax.vmap(per_object)(ids, objs.points, objs.points_valid, objs.size, objs.centre, peak)   # (N, V)
+    if culled:
+        ov = object_views(geoms, owner, objs, cam_pos[views], cam_mat[views], down, peak, params, stop_range)
+    else:
+        ov = jax.vmap(per_object)(ids, objs.points, objs.points_valid, objs.size, objs.centre, peak)   # (N, V)
     ov = ov.replace(prob=jnp.where(objs.present[:, None], ov.prob, 0.0))
     fired = jax.random.uniform(key, ov.prob.shape) < ov.prob
     hit = jnp.any(fired, axis=1)
