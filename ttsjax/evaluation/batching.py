@@ -58,7 +58,8 @@ TAIL_FACTOR = 2      # each smaller tail size is the previous one / TAIL_FACTOR 
 TAIL_MIN = 16        # ... and at least this many slots (below it a step costs little more than its overhead)
 REFILL_BUCKET = 2    # refills are padded to a power of REFILL_BUCKET slots (few compiled shapes; 2 measured
 #                      better than 4: less padding to copy, 0.7 s against 0.85 s of refills per 768 episodes)
-STATE_SKIPPED = ("uav", "dist_history", "key")   # LoopState fields not fetched (no record needs them)
+STATE_SKIPPED = ("uav", "dist_history", "key", "depth", "depth_ok")   # LoopState fields not fetched (no record
+#                                                                        needs them)
 
 
 def tail_sizes(batch_size: int, tail: str = "shrink") -> tuple[int, ...]:

@@ -103,7 +103,11 @@ class LoopState:
     for the baseline's assistant levels ("L1", "L2", `ttsjax.sim.assistant`): prev_position (3,) the
     position at the start of the previous decision (the start at first); help_history (L2_WINDOW,) bool the
     L2 help given at the last decisions, oldest first (True-filled at the start: `assistant.l2_help`);
-    target_detected () bool whether the stop detector saw the target from the current position."""
+    target_detected () bool whether the stop detector saw the target from the current position.
+    With the stuck rules and the JAX depth caster (`Environment.carry_views`; None otherwise): depth (5, H, W)
+    the views the last decision's stuck rules rendered at the current pose, depth_ok () bool whether they
+    are that pose's (False at the start and after a collision): the next `observe` reuses them instead of
+    rendering the same views again."""
 
     uav: flight.UAVState
     step: jax.Array
@@ -120,6 +124,8 @@ class LoopState:
     prev_position: jax.Array
     help_history: jax.Array
     target_detected: jax.Array
+    depth: jax.Array | None = None
+    depth_ok: jax.Array | None = None
 
 
 @struct.dataclass
@@ -202,12 +208,22 @@ class Environment:
         if config.depth_backend == "mujoco":
             self.depth_host = depth_lib.DepthHost(config.resolution)
         self.depth_fn = depth_lib.make_depth_fn(config.depth_backend, config.resolution, host=self.depth_host)
+        # the stuck rules render the views at the pose the next decision observes: carried in the loop state
+        # (the host backend renders a whole batch per call, so it keeps rendering in observe)
+        self.carry_views = config.stuck and config.depth_backend == "jax"
 
     def observe(self, eps: EpisodeArrays, state: LoopState) -> proposers.Observation:
         """Batch: depth views, then the rest per episode. The JAX caster runs under `lax.map`: its culling
         loops then stop per episode, not at the batch's slowest (measured ~2x faster than vmap), and an
-        ended episode's slot costs nothing (its views are not used)."""
-        depth = self.render(eps, state.uav.position, state.uav.yaw, state.active)
+        ended episode's slot costs nothing (its views are not used). With `carry_views`, a slot whose state
+        holds its pose's views (depth_ok: rendered by the last decision's stuck rules, the same caster at the
+        same pose) reuses them; only the others render."""
+        if not self.carry_views:
+            depth = self.render(eps, state.uav.position, state.uav.yaw, state.active)
+        else:
+            carried = state.active & state.depth_ok
+            depth = self.render(eps, state.uav.position, state.uav.yaw, state.active & ~carried)
+            depth = jnp.where(carried[:, None, None, None], state.depth, depth)
         return jax.vmap(self._observation_one)(eps, state, depth)
 
     def render(self, eps: EpisodeArrays, pos, yaw, active):
@@ -268,11 +284,44 @@ class Environment:
                 raise ValueError("stuck_tiny_diff needs the observation's depth views (obs.depth)")
             views = (obs.depth if self.config.stuck_tiny_diff else None,
                      self.render(eps, after.position, after.yaw, state.active & (hit < 0)))
+        det = None
+        if self.config.detector == "baseline":
+            det = self._baseline_detection(keys, eps, result, positions, hit, params, state.active)
         new, end_pos, stop = jax.vmap(self._finish_one)(keys, eps, state, decision, result, positions, hit, params,
-                                                        views)
+                                                        views, det)
         helped = jax.vmap(assistant.push_help)(state.help_history, obs.hint != assistant.HINT_NONE)  # L2's deque
         new = new.replace(help_history=jnp.where(state.active[:, None], helped, new.help_history))
         return new, end_pos, stop
+
+    @staticmethod
+    def _end_pose(result, positions, hit):
+        """One episode after its flight: (end position (3,), UAV state), the first colliding step's if any."""
+        collided = hit >= 0
+        end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
+        uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
+        return end_pos, uav
+
+    def _baseline_detection(self, keys, eps: EpisodeArrays, result, positions, hit, params: EvalParams, active):
+        """Batch: the "baseline" detector at each slot's end pose, (detected, false stop, source) (B,). Under
+        `lax.map`, one episode at a time (measured faster than vmap: its culling loops stop per episode, and
+        the temporaries stay small); an ended slot is skipped (False, False, -1: its new state is not kept)."""
+        cfg = self.config
+        end_pos, uav = jax.vmap(self._end_pose)(result, positions, hit)
+        objs = jax.vmap(self._objects)(eps)
+
+        def one(x):
+            key, geoms, owner, ob, pos, yaw, prm, detect_prob, false_stop_prob, live = x
+
+            def run():
+                cam_pos, cam_mat = depth_lib.camera_frames(pos, yaw)
+                d = detector.detect_baseline(key, geoms, owner, ob, cam_pos, cam_mat, detect_prob, false_stop_prob,
+                                             prm, cfg.stop_range)
+                return d.target_stop, d.distractor_stop, d.source
+
+            return jax.lax.cond(live, run, lambda: (jnp.bool_(False), jnp.bool_(False), jnp.int32(-1)))
+
+        return jax.lax.map(one, (keys, eps.geoms, eps.owner, objs, end_pos, uav.yaw, params.detector,
+                                 params.detect_prob, params.false_stop_prob, active))
 
     def _objects(self, ep: EpisodeArrays) -> detector.DetectorObjects:
         """The target and the distractors as the "baseline" detector's N = 1 + D objects."""
@@ -301,13 +350,14 @@ class Environment:
         return stuck
 
     def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
-                    params: EvalParams, views=None):
+                    params: EvalParams, views=None, det=None):
+        """One episode's end of decision; det: the "baseline" detector's (detected, false stop, source) at the
+        end pose (`_baseline_detection`), None for the oracle detector (run here)."""
         cfg = self.config
         collided = hit >= 0
-        end_pos = jnp.where(collided, positions[jnp.maximum(hit, 0)], result.qpos[:3])
-        uav = flight.UAVState(qpos=result.qpos.at[:3].set(end_pos), qvel=jnp.where(collided, 0.0, result.qvel))
-        cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
+        end_pos, uav = self._end_pose(result, positions, hit)
         if cfg.detector == "oracle":
+            cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
             target_seen, distractor_seen = detector.detect(
                 ep.geoms, ep.owner, ep.target, ep.distractors, ep.distractor_valid, end_pos, cam_pos, cam_mat,
                 jnp.float32(90.0), cfg.resolution, cfg.stop_range)
@@ -317,10 +367,7 @@ class Environment:
             source = jnp.where(detected, 0, jnp.where(false_stop, 1, -1)).astype(jnp.int32)
             seen = target_seen
         else:
-            det = detector.detect_baseline(key, ep.geoms, ep.owner, self._objects(ep), cam_pos, cam_mat,
-                                           params.detect_prob, params.false_stop_prob, params.detector,
-                                           cfg.stop_range)
-            detected, false_stop, source = det.target_stop, det.distractor_stop, det.source
+            detected, false_stop, source = det
             seen = detected     # the detector fired on the target (front or down view; the baseline's L2 asks all five)
         stop = ~collided & (detected | false_stop)
         dist = jnp.linalg.norm(end_pos - ep.target)
@@ -361,7 +408,9 @@ class Environment:
                         dist_history=history, key=state.key, oracle=oracle,
                         stop_source=jnp.where(first_stop, source, state.stop_source),
                         prev_position=state.uav.position, help_history=state.help_history,
-                        target_detected=seen)   # the L2 trigger's target detection (assistant.l2_help)
+                        target_detected=seen,   # the L2 trigger's target detection (assistant.l2_help)
+                        depth=views[1] if self.carry_views else None,
+                        depth_ok=~collided if self.carry_views else None)
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
@@ -382,7 +431,15 @@ class Environment:
                          dist_history=jnp.full(n_hist, dist0, jnp.float32),
                          key=jax.random.fold_in(jax.random.PRNGKey(seed), index), oracle=jnp.bool_(False),
                          stop_source=jnp.int32(-1), prev_position=ep.start.qpos[:3],
-                         help_history=assistant.initial_help_history(), target_detected=jnp.bool_(False))
+                         help_history=assistant.initial_help_history(), target_detected=jnp.bool_(False),
+                         **self._no_views())
+
+    def _no_views(self) -> dict:
+        """LoopState's carried views at the start: none (depth_ok False), or the fields off (None)."""
+        if not self.carry_views:
+            return {}
+        res = self.config.resolution
+        return dict(depth=jnp.zeros((5, res, res), jnp.float32), depth_ok=jnp.bool_(False))
 
     def pads(self, episodes: Sequence[Episode]) -> tuple[int, int]:
         """(geoms, reference-path points) padded sizes that fit every episode given (one compiled shape)."""
