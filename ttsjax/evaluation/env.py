@@ -291,6 +291,9 @@ class Environment:
                                                         views, det)
         helped = jax.vmap(assistant.push_help)(state.help_history, obs.hint != assistant.HINT_NONE)  # L2's deque
         new = new.replace(help_history=jnp.where(state.active[:, None], helped, new.help_history))
+        if self.carry_views:        # the views at the end pose, for the next observe (a collided slot has none)
+            new = new.replace(depth=jnp.where(state.active[:, None, None, None], views[1], state.depth),
+                              depth_ok=jnp.where(state.active, hit < 0, state.depth_ok))
         return new, end_pos, stop
 
     @staticmethod
@@ -352,7 +355,7 @@ class Environment:
     def _finish_one(self, key, ep: EpisodeArrays, state: LoopState, decision, result, positions, hit,
                     params: EvalParams, views=None, det=None):
         """One episode's end of decision; det: the "baseline" detector's (detected, false stop, source) at the
-        end pose (`_baseline_detection`), None for the oracle detector (run here)."""
+        end pose (`_baseline_detection`; None: run here, as for the oracle detector)."""
         cfg = self.config
         collided = hit >= 0
         end_pos, uav = self._end_pose(result, positions, hit)
@@ -367,6 +370,12 @@ class Environment:
             source = jnp.where(detected, 0, jnp.where(false_stop, 1, -1)).astype(jnp.int32)
             seen = target_seen
         else:
+            if det is None:         # one episode on its own (act passes the batch's, from _baseline_detection)
+                cam_pos, cam_mat = depth_lib.camera_frames(end_pos, uav.yaw)
+                d = detector.detect_baseline(key, ep.geoms, ep.owner, self._objects(ep), cam_pos, cam_mat,
+                                             params.detect_prob, params.false_stop_prob, params.detector,
+                                             cfg.stop_range)
+                det = d.target_stop, d.distractor_stop, d.source
             detected, false_stop, source = det
             seen = detected     # the detector fired on the target (front or down view; the baseline's L2 asks all five)
         stop = ~collided & (detected | false_stop)
@@ -409,8 +418,7 @@ class Environment:
                         stop_source=jnp.where(first_stop, source, state.stop_source),
                         prev_position=state.uav.position, help_history=state.help_history,
                         target_detected=seen,   # the L2 trigger's target detection (assistant.l2_help)
-                        depth=views[1] if self.carry_views else None,
-                        depth_ok=~collided if self.carry_views else None)
+                        depth=state.depth, depth_ok=state.depth_ok)     # set by act (carry_views)
         new = jax.tree.map(lambda a, b: jnp.where(state.active, a, b), new, state)
         return new, end_pos, stop
 
