@@ -282,8 +282,11 @@ class Environment:
             after = flight.UAVState(qpos=result.qpos, qvel=result.qvel)
             if self.config.stuck_tiny_diff and not hasattr(obs, "depth"):
                 raise ValueError("stuck_tiny_diff needs the observation's depth views (obs.depth)")
+            live = state.active & (hit < 0)
+            if self.carry_views:    # the next decision's pose, as the state will hold it (see `_next_pose`)
+                after = flight.UAVState(qpos=self._next_pose(state, result, positions, hit), qvel=result.qvel)
             views = (obs.depth if self.config.stuck_tiny_diff else None,
-                     self.render(eps, after.position, after.yaw, state.active & (hit < 0)))
+                     self.render(eps, after.position, after.yaw, live))
         det = None
         if self.config.detector == "baseline":
             det = self._baseline_detection(keys, eps, result, positions, hit, params, state.active)
@@ -292,9 +295,19 @@ class Environment:
         helped = jax.vmap(assistant.push_help)(state.help_history, obs.hint != assistant.HINT_NONE)  # L2's deque
         new = new.replace(help_history=jnp.where(state.active[:, None], helped, new.help_history))
         if self.carry_views:        # the views at the end pose, for the next observe (a collided slot has none)
-            new = new.replace(depth=jnp.where(state.active[:, None, None, None], views[1], state.depth),
+            new = new.replace(uav=new.uav.replace(qpos=after.qpos),
+                              depth=jnp.where(state.active[:, None, None, None], views[1], state.depth),
                               depth_ok=jnp.where(state.active, hit < 0, state.depth_ok))
         return new, end_pos, stop
+
+    def _next_pose(self, state: LoopState, result, positions, hit):
+        """(B, 7) the qpos the new state holds (an ended slot keeps its own) as one materialized array
+        (optimization barrier), which act both renders the carried views from and puts in the state: the
+        heading is then computed from the same bits, laid out as the next observe reads them. (XLA:CPU rounds
+        an arctan2 of quaternion products by context, FMA contraction included: a heading computed from the
+        flight's own output can differ by an ulp from the next observe's and move some pixels by ~1e-4 m.)"""
+        end = jax.vmap(self._end_pose)(result, positions, hit)[1]
+        return jax.lax.optimization_barrier(jnp.where(state.active[:, None], end.qpos, state.uav.qpos))
 
     @staticmethod
     def _end_pose(result, positions, hit):
