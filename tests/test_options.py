@@ -18,9 +18,10 @@ from ttsjax.evaluation.progress import Progress
 
 def run_defaults() -> dict:
     """`ttsjax run`'s parsed defaults, {dest: value} (no argparse internals; `--detector-param`, a repeatable
-    NAME=VALUE flag of the run command, is checked by tests/test_protocol.py)."""
+    NAME=VALUE flag of the run command, is checked by tests/test_protocol.py, `--surrogate-params FILE` by
+    tests/test_calibrate.py)."""
     args = vars(build_parser().parse_args(["run"]))
-    return {k: v for k, v in args.items() if k not in ("command", "func", "detector_param")}
+    return {k: v for k, v in args.items() if k not in ("command", "func", "detector_param", "surrogate_params")}
 
 
 def test_the_run_parser_and_the_grid_schema_come_from_one_source():

@@ -1,5 +1,6 @@
 """`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
-`ttsjax rescore` and `ttsjax scene ...` (look at the world).
+`ttsjax rescore`, `ttsjax calibrate` (fit the surrogate's and the detector's knobs to target metrics,
+docs/calibrate.md) and `ttsjax scene ...` (look at the world).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
 surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ttsjax.cli.calibrate import add_calibrate_parser
 from ttsjax.cli.common import Parser, run_command
 from ttsjax.cli.rescore import add_rescore_parser
 from ttsjax.cli.run import add_run_parser
@@ -22,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_parser(sub)
     add_rescore_parser(sub)
     add_sweep_parser(sub)
+    add_calibrate_parser(sub)
     from ttsjax.cli import scene as scene_cli
 
     scene_cli.add_scene_commands(sub)

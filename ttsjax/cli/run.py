@@ -20,6 +20,10 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--detector-param", action="append", default=[], metavar="NAME=VALUE",
                    help="a knob of the baseline stop detector (repeatable): px50, px_scale, vis_power, sim_power, "
                         "resolution, max_box_w, max_box_h (docs/protocol.md)")
+    p.add_argument("--surrogate-params", default=None, metavar="FILE",
+                   help="a knob file (the fitted_knobs.json `ttsjax calibrate` writes, docs/calibrate.md): its "
+                        "surrogate and detector knobs replace the defaults; --detect-prob, --false-stop-prob and "
+                        "--detector-param given explicitly win over it")
     add_vlm_arguments(p)
     p.set_defaults(func=cmd_run)
     return p

@@ -98,12 +98,42 @@ def detector_knobs(args) -> tuple[dict, list[str]]:
     return knobs, problems
 
 
+def knob_file(args) -> tuple[dict, list[str]]:
+    """({knob name: value}, problems) of `args.surrogate_params` (`--surrogate-params FILE`, the knob file
+    `ttsjax calibrate` writes; `ttsjax.evaluation.knobs`): {} when no file is given. Problems: the file's
+    (unreadable, an unknown knob, a value out of range) and combinations no run can make (surrogate knobs with
+    another proposer or a real VLM, knobs `--reflection neutral` sets)."""
+    from ttsjax.evaluation import knobs as K
+
+    path = getattr(args, "surrogate_params", None)
+    if not path:
+        return {}, []
+    try:
+        values = K.read_knob_file(path)
+    except K.KnobFileError as e:
+        return {}, [f"--surrogate-params: {e}"]
+    problems = []
+    surrogate = sorted(k for k in values if k.startswith("surrogate."))
+    if surrogate and (getattr(args, "proposer", "surrogate") != "surrogate" or getattr(args, "vlm", None)):
+        problems.append(f"--surrogate-params {path}: sets {surrogate[0]}, a knob of the surrogate VLM; it needs "
+                        "--proposer surrogate and no --vlm")
+    if getattr(args, "reflection", "helps") == "neutral":
+        from ttsjax.policy import proposers as P
+
+        clash = [k for k in surrogate if k.split(".", 1)[1] in P.REFLECTION_NEUTRAL]
+        if clash:
+            problems.append(f"--surrogate-params {path}: sets {', '.join(clash)}, which --reflection neutral "
+                            "sets too (use one or the other)")
+    return values, problems
+
+
 def value_problems(args, cli_names: bool = True) -> list[str]:
     """Range checks of the numbers (from the `RunOptions` metadata) and combinations no run can make; option
     names as `--max-speed`, or as grid keys `max_speed`. Runs before anything is built or written."""
     name = (lambda d: "--" + d.replace("_", "-")) if cli_names else (lambda d: d)
     out = [p for key, o in OPTIONS.items() if (p := o.problem(getattr(args, key, None), name(key)))]
     out += detector_knobs(args)[1]
+    out += knob_file(args)[1]
     if getattr(args, "vlm", None) is not None and args.safety == "geometric":
         # the geometric term scores against obstacle geometry, which never reaches a host proposer's step
         out.append(f"{name('vlm')} cannot be combined with {name('safety')} geometric (a real VLM's candidates "
@@ -113,15 +143,24 @@ def value_problems(args, cli_names: bool = True) -> list[str]:
 
 def eval_params(ev, args):
     """The traced `EvalParams` of the options for evaluator `ev` (reflection regime, score, speed, detector;
-    `args.surrogate` {field: value} and `args.detect_prob` when a sweep sets them)."""
+    `args.surrogate` {field: value} and `args.detect_prob` when a sweep sets them). A knob file
+    (`--surrogate-params`) sets its knobs over the defaults and the reflection regime; an explicitly set
+    `--detect-prob`, `--false-stop-prob` or `--detector-param` (or a sweep's surrogate.<field>) wins over it."""
     import jax.numpy as jnp
 
+    from ttsjax.evaluation import knobs as K
     from ttsjax.policy import proposers as P
 
     params = ev.default_params(args.par, args.ser)
+    if args.proposer == "surrogate" and args.reflection == "neutral" and params.proposer is not None:
+        params = params.replace(proposer=params.proposer.replace(**P.REFLECTION_NEUTRAL))
+    from_file, problems = knob_file(args)
+    if problems:
+        raise SettingsError(problems[0])
+    file_stops = {k.split(".", 1)[1]: v for k, v in from_file.items()
+                  if k.split(".", 1)[1] in K.STOP_FIELDS and k.startswith("detector.")}
+    params = K.apply_knobs(params, {k: v for k, v in from_file.items() if k.split(".", 1)[1] not in file_stops})
     prop = params.proposer
-    if args.proposer == "surrogate" and args.reflection == "neutral" and prop is not None:
-        prop = prop.replace(**P.REFLECTION_NEUTRAL)
     knobs = getattr(args, "surrogate", None) or {}
     if knobs:
         prop = prop.replace(**{k: jnp.float32(v) for k, v in knobs.items()})
@@ -129,9 +168,9 @@ def eval_params(ev, args):
 
     preset = protocol.param_defaults(args.protocol)
     stops = {}
-    for key in ("detect_prob", "false_stop_prob"):   # set > the protocol's > the evaluator's default
+    for key in ("detect_prob", "false_stop_prob"):   # set > the knob file's > the protocol's > the default
         value = getattr(args, key, None)
-        value = preset.get(key) if value is None else value
+        value = file_stops.get(key, preset.get(key)) if value is None else value
         stops[key] = getattr(params, key) if value is None else jnp.float32(value)
     detector = params.detector.replace(**{k: jnp.float32(v) for k, v in detector_knobs(args)[0].items()})
     return params.replace(
@@ -177,7 +216,18 @@ def run_config(args, splits, eps, config, ev, host, params, out, command: str = 
         "vlm": host.settings() if host is not None and hasattr(host, "settings") else None,
         "checkpoint": checkpoint_info(ev.proposer),
         "resume": args.resume, "overwrite": args.overwrite, "out_dir": str(out),
+        **knob_file_record(args),
     }
+
+
+def knob_file_record(args) -> dict:
+    """config.json's record of a knob file: {} without one (so a run's config.json is as before), else
+    {"surrogate_params_file": its path, "surrogate_params_knobs": the knobs it set} (the resolved values of
+    every knob are in "proposer_params", "detector_params", "detect_prob" and "false_stop_prob")."""
+    path = getattr(args, "surrogate_params", None)
+    if not path:
+        return {}
+    return {"surrogate_params_file": str(path), "surrogate_params_knobs": knob_file(args)[0]}
 
 
 def close_host(host, out) -> None:
