@@ -327,8 +327,8 @@ def _mean_unit(es) -> list[float]:
 def calibrate(setup: Setup, out, *, resume: bool = False, overwrite: bool = False, command=None, log=None,
               evaluator=None, progress=None) -> dict:
     """Run (or continue) a calibration into `out`; returns {"final": ..., "generations": [...], "out": out}.
-    `log(line)` reports each generation; `evaluator` reuses a compiled program (tests); `progress(done,
-    decision, active)` is called after every decision of a generation's run_many."""
+    `log(line)` reports each generation; `evaluator` reuses a compiled program (tests); `progress`, a
+    `ttsjax.evaluation.progress.Progress`, is restarted for each generation and called after its every decision."""
     from ttsjax.evaluation.run_folder import check_writable, lock_folder, make_folder
 
     out = Path(out)
@@ -381,7 +381,11 @@ def _loop(setup: Setup, sim: Simulator, out: Path, log, progress) -> dict:
         t0 = time.perf_counter()
         units = [[min(max(float(v), 0.0), 1.0) for v in x] for x in es.ask()]
         knob_sets = [SP.to_knobs(dims, u) for u in units]
-        metrics = sim.evaluate(knob_sets, setup.seed, on_decision=progress)
+        on_decision = None
+        if progress is not None:
+            progress.restart(len(knob_sets) * len(sim.episodes), 0, f"generation {g + 1}/{setup.generations}")
+            on_decision = lambda d, active, finished: progress(finished, d, active)  # noqa: E731
+        metrics = sim.evaluate(knob_sets, setup.seed, on_decision=on_decision)
         fs = [objective(targets, m) for m in metrics]
         es.tell([np.asarray(u) for u in units], fs)
         order = int(np.argmin(fs))

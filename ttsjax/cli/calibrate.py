@@ -20,8 +20,8 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--targets", default=None, metavar="FILE",
                    help="targets TOML (default: the paper's single pass on ts, uo, um, shipped with ttsjax)")
     p.add_argument("--knobs", default=None, metavar="LIST",
-                   help="comma-separated knobs to fit, each NAME, NAME=LO:HI or NAME=LO:HI:log (default: "
-                        "ttsjax.calibrate.space.DEFAULT_KNOBS)")
+                   help="comma-separated knobs to fit, each NAME, NAME=LO:HI or NAME=LO:HI:log; none given: "
+                        "ttsjax.calibrate.space.DEFAULT_KNOBS (docs/calibrate.md)")
     p.add_argument("--population", type=positive_int, default=64, help="settings per generation (one program)")
     p.add_argument("--generations", type=positive_int, default=10,
                    help="generations to run (a resumed calibration may raise it)")
@@ -87,13 +87,19 @@ def cmd_calibrate(args) -> int:
     out = Path(args.out or Path("results") / "calibrations" / datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     command = {"command": "ttsjax calibrate", **{k: v for k, v in vars(args).items() if k not in ("func",)}}
+    from ttsjax.evaluation.progress import Progress
+
+    progress = Progress(1, not args.quiet)
     try:
-        result = calibrate(setup, out, resume=args.resume, overwrite=args.overwrite, command=command, log=log)
+        result = calibrate(setup, out, resume=args.resume, overwrite=args.overwrite, command=command, log=log,
+                           progress=progress)
     except (RunFolderError, FileExistsError) as e:
         raise CliError(str(e)) from None
     except KeyboardInterrupt:
+        progress.close()
         print(f"\ninterrupted: finished generations are kept in {out}/; continue with --resume", file=sys.stderr)
         return 130
+    progress.close()
     print((out / "residuals.md").read_text().rstrip())
     final = result["final"]
     fitted = final["candidates"][final["fitted"]]
