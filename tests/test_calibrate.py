@@ -372,3 +372,25 @@ def test_a_kill_between_generations_loses_only_that_generation(fitted, tmp_path)
     gens = F.load_generations(tmp_path / "k")
     assert [[m["unit"] for m in g["population"]] for g in gens] == [
         [m["unit"] for m in g["population"]] for g in whole["generations"]]
+
+
+@pytest.mark.slow
+def test_check_rows_fly_their_own_proposer_with_the_fitted_detector_knobs(truth_targets, tmp_path):
+    """--checks: a Random and a Fixed Action row (their own compiled programs), in checks.json and the table."""
+    targets, sim, _ = truth_targets
+    text = toml_text(doc({"ci_ts": {"NE": {"value": targets.targets[0].value, "interval": [targets.targets[0].lo,
+                                                                                           targets.targets[0].hi]}}}))
+    text += ('[check.random]\nproposer = "random"\nassistant = "none"\n[check.random.ci_ts]\n'
+             'SR = { value = 0.0, interval = [0.0, 1.0] }\n'
+             '[check.fixed]\nproposer = "fixed"\nassistant = "none"\n[check.fixed.ci_ts]\n'
+             'SR = { value = 2.0, interval = [1.0, 3.0] }\n')
+    (tmp_path / "t.toml").write_text(text)
+    setup = F.Setup(targets=T.load_targets(tmp_path / "t.toml"), dims=SP.parse_knobs("detector.detect_prob"),
+                    population=4, generations=1, checks=True, **SMALL)
+    result = F.calibrate(setup, tmp_path / "c", evaluator=sim.ev)
+    rows = result["checks"]["rows"]
+    assert set(rows) == {"random", "fixed"} and rows["fixed"]["proposer"] == "fixed"
+    fitted = result["final"]["candidates"][result["final"]["fitted"]]["knobs"]
+    assert rows["random"]["detector_knobs"]["detector.detect_prob"] == pytest.approx(fitted["detector.detect_prob"])
+    res = json.loads((tmp_path / "c" / "residuals.json").read_text())
+    assert res["checks_total"] == 2 and {r["row"] for r in res["checks"]} == {"check: random", "check: fixed"}
