@@ -1,5 +1,6 @@
 """`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
-`ttsjax rescore`, `ttsjax compare` (paired differences of runs on the same episodes), `ttsjax scene ...` (look at
+`ttsjax rescore`, `ttsjax compare` (paired differences of runs on the same episodes), `ttsjax calibrate` (fit the surrogate's and
+the detector's knobs to target metrics, docs/calibrate.md), `ttsjax scene ...` (look at
 the world, check your own files) and `ttsjax episodes generate` (episodes for any map).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ttsjax.cli.calibrate import add_calibrate_parser
 from ttsjax.cli.common import Parser, run_command
 from ttsjax.cli.compare import add_compare_parser
 from ttsjax.cli.rescore import add_rescore_parser
@@ -25,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_rescore_parser(sub)
     add_sweep_parser(sub)
     add_compare_parser(sub)
+    add_calibrate_parser(sub)
     from ttsjax.cli import scene as scene_cli
     from ttsjax.cli.episodes import add_episodes_commands
 
