@@ -1,7 +1,7 @@
 """`ttsjax` command line: `ttsjax run` (the evaluator), `ttsjax sweep` (a grid of runs, docs/sweep.md),
-`ttsjax rescore`, `ttsjax compare` (paired differences of runs on the same episodes), `ttsjax calibrate` (fit the surrogate's and
-the detector's knobs to target metrics, docs/calibrate.md), `ttsjax scene ...` (look at
-the world, check your own files) and `ttsjax episodes generate` (episodes for any map).
+`ttsjax rescore`, `ttsjax compare` (paired differences of runs on the same episodes), `ttsjax calibrate` (fit the
+surrogate's and the detector's knobs to target metrics, docs/calibrate.md), `ttsjax scene ...` (look at the world,
+check your own files) and `ttsjax episodes generate` (episodes for any map).
 
 `ttsjax run` with no arguments evaluates the built-in default: the `ci` subsets of the three splits with the
 surrogate VLM at Par 3, Ser 2, and prints the table in the paper's layout.
