@@ -38,8 +38,9 @@ The baseline's rules, behind EvalConfig options (defaults off: the rules above; 
                            UAV moved < 0.1 m during the decision ("distance"); with stuck_tiny_diff=True also
                            when the mean |depth change| of the down view (the last view the baseline compares)
                            is < 3/2.55 m ("tiny diff": it fires on level flight over flat ground). Read before
-                           the stop, like the baseline's check_collision_by_depth. Costs one more depth
-                           render per decision (the views after the flight).
+                           the stop, like the baseline's check_collision_by_depth. The views after the flight
+                           are the next observation's (JAX caster: carried in the loop state, not rendered
+                           twice; the host backend renders them once more per decision).
   early_end=True           "stopped_far": a stop while the first stop was farther than 20 m from the target
                            (the baseline's early_end) and a commanded waypoint has come within 20 m of it
                            (oracle success) ends the episode (the baseline's update_metric); without it such
