@@ -52,15 +52,24 @@ def test_server_going_away_mid_run_keeps_finished_episodes_and_resumes(tmp_path)
     eps = episodes.load_split("ci_ts")[:2]
     config = EV.EvalConfig(p_max=2, s_max=1, engine="rigid", resolution=8, max_decisions=3, batch_size=1)
     fast = dict(image_source="depth", image_size=16, timeout=1.0, max_retries=1)
+    # The server goes away right after the first episode's last request: with one slot, every request of the
+    # first episode comes before any of the second's, so counting them in a healthy run of the first episode
+    # alone makes the cut deterministic (stopping it from the progress callback raced the background part
+    # writer, whose commit may be reported only after the second episode has finished).
+    with ScriptedServer() as healthy:
+        EV.evaluate(eps[:1], config, host_proposer=OpenAIProposer(healthy.url, "m", **fast))
+        first_episode_requests = len(healthy.requests)
+    assert first_episode_requests >= 1
     server = ScriptedServer()
 
-    def stop_after_first_episode(done, decision, active):
-        if decision is None and done == 1:
-            server.stop()
+    def go_away_after_first_episode(k):
+        if k > first_episode_requests:
+            server.stop()   # this request's connection too: the client sees the server vanish mid-request
+        return 0.0
 
+    server.delay = go_away_after_first_episode
     with pytest.raises(ProposerUnavailable):
-        EV.evaluate(eps, config, out_dir=tmp_path, progress=stop_after_first_episode,
-                    host_proposer=OpenAIProposer(server.url, "m", **fast))
+        EV.evaluate(eps, config, out_dir=tmp_path, host_proposer=OpenAIProposer(server.url, "m", **fast))
     assert pq.read_table(tmp_path / "episodes.parquet").num_rows == 1
     with ScriptedServer() as again:
         recs, _, timing = EV.evaluate(eps, config, out_dir=tmp_path, resume=True,
