@@ -23,6 +23,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax.numpy as jnp  # noqa: E402
 
+from ttsjax.evaluation import knobs as K  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
 from ttsjax.evaluation import protocol  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
@@ -99,8 +100,13 @@ def main():
     ap.add_argument("--protocol", default="baseline", choices=sorted(protocol.PROTOCOLS),
                     help="evaluation rules (docs/protocol.md); legacy regenerates the tables before 2026-12-15")
     ap.add_argument("--only", default=None, help="comma-separated row numbers (1-based) to run, default all")
+    ap.add_argument("--surrogate-params", default=None, metavar="FILE",
+                    help="a knob file (`ttsjax calibrate`'s fitted_knobs.json): its surrogate knobs on every "
+                         "surrogate row, its detector knobs on every row; labels say so")
     ap.add_argument("--out", default="results/table1")
     args = ap.parse_args()
+    fitted = K.read_knob_file(args.surrogate_params) if args.surrogate_params else {}
+    detector_knobs = {k: v for k, v in fitted.items() if k.startswith("detector.")}
     preset = protocol.protocol(args.protocol)
     methods = METHODS if args.only is None else [METHODS[int(i) - 1] for i in args.only.split(",")]
     out = Path(args.out)
@@ -117,9 +123,14 @@ def main():
         ev = EV.Evaluator(config)
         params = score_params(ev, method, safety).replace(
             **{k: jnp.float32(v) for k, v in preset["params"].items()})
+        applied = fitted if proposer == "surrogate" else detector_knobs
+        if applied:   # a fitted setting: the row's label names it (not the hand-set surrogate's row)
+            params = K.apply_knobs(params, applied)
+            label = f"{label} [fitted: {'surrogate + detector' if proposer == 'surrogate' else 'detector'}]"
         run_config = {"method": label, "protocol": args.protocol, "eval": dataclasses.asdict(config), "par": par,
                       "ser": ser, "episodes_per_split": args.episodes, "seed": args.seed,
-                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob)}
+                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob),
+                      "knobs": {"file": args.surrogate_params, "applied": applied} if applied else None}
         if len(method) > 8:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()

@@ -271,3 +271,45 @@ def test_episode_arrays_fill_the_perception_fields():
         assert (pts[:, 2] >= -1e-6).all() and (pts[:, 2] <= g.pos[:, 2].max() + 1e-5).all()
     # similarity to the pink ball: the parasol shares the colour only (0.3), the purple ball the shape (0.7)
     np.testing.assert_allclose(np.asarray(a.distractor_similarity)[:2], [0.3, 0.7], atol=1e-6)
+
+
+def test_episode_arrays_mark_the_maps_held_out_of_training():
+    assert bool(_arrays(load_split("ci_um")[0]).map_unseen)
+    assert not bool(_arrays(load_split("ci_ts")[0]).map_unseen)
+    assert maps.map_info(load_split("ci_um")[0].scene)["role"] == "unseen"
+
+
+@jax.jit
+def _blind_and_seen(keys, info, params):
+    """Aims of the range-mode surrogate (every other effect off): at a visible target 20 m ahead on +x, and
+    flying blind by the instruction's bearing (+y) at a target behind a wall."""
+    model = SurrogateVLM(perception="range")
+    seen = jax.vmap(lambda k: model.propose(k, make_obs(open_views()), info, params)[0])(keys)
+    walled = make_obs(np.full((5, 16, 16), 2.0, np.float32), bearing=(0.0, 1.0, 0.0))
+    blind = jax.vmap(lambda k: model.propose(k, walled, info, params)[0])(keys)
+    return seen, blind
+
+
+def test_the_unseen_map_factor_widens_both_bearing_noises_on_unseen_maps_only():
+    keys = jax.random.split(jax.random.PRNGKey(3), 256)
+    quiet = dict(range_noise=0.0, p_follow_hint=0.0, p_obstacle_aware=0.0, down_bias=0.0, step_sigma=0.0,
+                 p_confuse=0.0)
+    info = make_info((20.0, 0.0, 10.0))
+    angle = lambda p, axis: np.arctan2(np.asarray(p)[:, 1 - axis], np.asarray(p)[:, axis])  # noqa: E731
+    base_seen, base_blind = _blind_and_seen(keys, info.replace(map_unseen=jnp.bool_(True)), SurrogateParams(**quiet))
+    f3 = SurrogateParams(**quiet, unseen_map_factor=3.0)
+    seen, blind = _blind_and_seen(keys, info.replace(map_unseen=jnp.bool_(True)), f3)
+    # the same normal draws, three times the angle: seen aims about +x, blind ones about +y
+    wrapped = lambda a: np.angle(np.exp(1j * a))  # noqa: E731   (blind noise 0.6 x 3 wraps past pi)
+    np.testing.assert_allclose(wrapped(angle(seen, 0) - 3 * angle(base_seen, 0)), 0.0, atol=1e-4)
+    np.testing.assert_allclose(wrapped(angle(blind, 1) - 3 * angle(base_blind, 1)), 0.0, atol=1e-4)
+    assert np.std(angle(base_seen, 0)) > 0.1            # the noise is there to be scaled (bearing_noise 0.2)
+    for flag in (jnp.bool_(False), None):               # a seen map (or no flag): bit for bit the factor-1 aims
+        s, b = _blind_and_seen(keys, info.replace(map_unseen=flag), f3)
+        s1, b1 = _blind_and_seen(keys, info.replace(map_unseen=flag), SurrogateParams(**quiet))
+        np.testing.assert_array_equal(np.asarray(s), np.asarray(s1))
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(b1))
+    from ttsjax.evaluation import knobs
+    assert "surrogate.unseen_map_factor" in knobs.knob_names()
+    assert knobs.knob_problem("surrogate.unseen_map_factor", 0.5)      # below 1: out of range
+    assert knobs.knob_problem("surrogate.unseen_map_factor", 2.0) is None

@@ -21,7 +21,7 @@ from ttsjax.evaluation.options import SettingsError
 # separates UO from TS), and the detector that turns an approach into a stop (peak probability, px50, look-alikes).
 DEFAULT_KNOBS = (
     "surrogate.p_follow_hint", "surrogate.blind_bearing_noise", "surrogate.p_obstacle_aware",
-    "surrogate.recog_px50", "surrogate.unseen_px_factor",
+    "surrogate.recog_px50", "surrogate.unseen_px_factor", "surrogate.unseen_map_factor",
     "detector.detect_prob", "detector.false_stop_prob", "detector.px50",
 )
 # (lo, hi, log) search bounds of knobs whose valid range is unbounded or too wide to search
@@ -32,6 +32,7 @@ SEARCH_BOUNDS: dict[str, tuple[float, float, bool]] = {
     "surrogate.recog_px50": (2.0, 64.0, True),
     "surrogate.recog_px_scale": (0.1, 2.0, True),
     "surrogate.unseen_px_factor": (0.5, 8.0, True),
+    "surrogate.unseen_map_factor": (1.0, 8.0, True),
     "surrogate.step_median": (2.0, 15.0, True),
     "surrogate.step_sigma": (0.05, 1.5, True),
     "surrogate.down_bias": (0.0, 3.0, False),

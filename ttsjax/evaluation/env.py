@@ -67,7 +67,8 @@ class EpisodeArrays:
     world metres), target_points_valid (S,); target_size (2,) (width, height) metres (`objects.object_size`);
     distractor_points (D, S, 3), distractor_points_valid (D, S), distractor_size (D, 2) (zeros / False for a
     padding distractor); distractor_similarity (D,) to the target type (`objects.similarity`, 0 padding);
-    target_unseen () bool: the target type is of the "unseen" split.
+    target_unseen () bool: the target type is of the "unseen" split; map_unseen () bool: the map is of role
+    "unseen" (`maps.episode_map_unseen`: the `um` split's maps).
     The surrogate's "apparent" perception reads the same facts (`proposers.EpisodeInfo`).
     stream () int32: the episode's random-stream id under `streams="crn"` (`episode_stream` of its id;
     `episode_arrays` fills it; a hand-built episode must set it to run under "crn")."""
@@ -93,6 +94,7 @@ class EpisodeArrays:
     distractor_similarity: jax.Array | None = None
     target_unseen: jax.Array | None = None
     stream: jax.Array | None = None
+    map_unseen: jax.Array | None = None
 
 
 def episode_stream(episode_id: str) -> int:
@@ -189,7 +191,7 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
         distractor_points=jnp.asarray(dpts), distractor_points_valid=jnp.asarray(dpv),
         distractor_size=jnp.asarray(dsize), distractor_similarity=jnp.asarray(dsim),
         target_unseen=jnp.bool_(objects.get_type(ep.target.type).split == "unseen"),
-        stream=jnp.int32(episode_stream(ep.episode_id)))
+        stream=jnp.int32(episode_stream(ep.episode_id)), map_unseen=jnp.bool_(maps.episode_map_unseen(ep)))
 
 
 def bearing_direction(ep: Episode) -> np.ndarray:
@@ -273,6 +275,7 @@ class Environment:
         k_goal, k_dec = jax.random.split(key)
         info = proposers.EpisodeInfo(target=ep.target, distractors=ep.distractors,
                                      distractor_valid=ep.distractor_valid,
+                                     map_unseen=ep.map_unseen,
                                      **{f: getattr(ep, f) for f in proposers.APPARENT_FIELDS})
         geoms = ep.geoms if self.config.safety == "geometric" else None
         return pipeline.explore_refine_select(k_dec, obs, info, self.goal(k_goal, ep, obs), self.proposer,

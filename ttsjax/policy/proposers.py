@@ -68,6 +68,7 @@ class EpisodeInfo:
     target_size (2,) (width, height) metres; distractor_points (D, S, 3), distractor_points_valid (D, S);
     distractor_size (D, 2); distractor_similarity (D,) in [0, 1], how alike each distractor looks to the target
     (1 = indistinguishable); target_unseen () bool, the target's type never occurs in training.
+    map_unseen () bool, the map is held out of training (read by either perception mode; None: a seen map).
     """
 
     target: jax.Array
@@ -81,6 +82,7 @@ class EpisodeInfo:
     distractor_size: jax.Array | None = None
     distractor_similarity: jax.Array | None = None
     target_unseen: jax.Array | None = None
+    map_unseen: jax.Array | None = None
 
 
 APPARENT_FIELDS = ("target_points", "target_points_valid", "target_size", "distractor_points",
@@ -173,6 +175,8 @@ class SurrogateParams:
     recog_vis_power: jax.Array = knob(1.0, NON_NEGATIVE)
     confuse_power: jax.Array = knob(1.0, NON_NEGATIVE)
     unseen_px_factor: jax.Array = knob(1.0, POSITIVE)
+    # the generalisation gap to maps held out of training (docs/surrogate.md, "Unseen maps"); 1: none
+    unseen_map_factor: jax.Array = knob(1.0, dict(low=1.0))
 
 
 REFLECTION_NEUTRAL = dict(p_correct=0.0, p_avoid=0.0, refine_noise_scale=1.0)
@@ -220,6 +224,14 @@ def apparent_recognition(obs: Observation, info: EpisodeInfo, params: SurrogateP
     p_d = jax.vmap(lambda pts, v, s, c: one(pts, v, s, c, params.recog_px50))(
         info.distractor_points, info.distractor_points_valid, info.distractor_size, info.distractors)
     return p_target, p_d
+
+
+def _unseen_map_gap(info: EpisodeInfo, params: SurrogateParams):
+    """`unseen_map_factor` on a map held out of training (`info.map_unseen`), else 1: the factor on the bearing
+    noises (target seen and blind) and on the probability of not looking where it flies (1 - p_obstacle_aware)."""
+    if info.map_unseen is None:
+        return jnp.float32(1.0)
+    return jnp.where(info.map_unseen, params.unseen_map_factor, 1.0)
 
 
 def _hint_direction(obs: Observation):
@@ -289,14 +301,17 @@ class SurrogateVLM:
         sees = sees_target | confused
         rel = aim - obs.position
         dist = jnp.linalg.norm(rel)
-        seen_dir = _rotz(_unit(rel), noise_scale * params.bearing_noise * jax.random.normal(k_b))
+        gap = _unseen_map_gap(info, params)
+        seen_dir = _rotz(_unit(rel), noise_scale * gap * params.bearing_noise * jax.random.normal(k_b))
         seen_dist = dist * jnp.exp(noise_scale * params.range_noise * jax.random.normal(k_r))
-        blind_dir = _rotz(obs.bearing, params.blind_bearing_noise * jax.random.normal(k_blind))
+        blind_dir = _rotz(obs.bearing, gap * params.blind_bearing_noise * jax.random.normal(k_blind))
         use_hint = (obs.hint != HINT_NONE) & (jax.random.uniform(k_hint) < params.p_follow_hint)
         blind_dir = jnp.where(use_hint, _hint_direction(obs), blind_dir)
         direction = jnp.where(sees, seen_dir, blind_dir)
         reach = jnp.where(sees, jnp.maximum(seen_dist - params.approach_margin, 0.0), jnp.inf)
-        aware = jax.random.uniform(jax.random.fold_in(key, 7)) < params.p_obstacle_aware
+        p_aware = jnp.where(gap != 1.0, jnp.clip(1.0 - (1.0 - params.p_obstacle_aware) * gap, 0.0, 1.0),
+                            params.p_obstacle_aware)   # exactly p_obstacle_aware on a seen map
+        aware = jax.random.uniform(jax.random.fold_in(key, 7)) < p_aware
         free_dir, free = _free_direction(obs, direction, params.clear_margin + 1.0)
         direction = jnp.where(aware, free_dir, direction)
         reach = jnp.where(aware, jnp.minimum(reach, jnp.maximum(free - params.clear_margin, 0.0)), reach)

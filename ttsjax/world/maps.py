@@ -222,6 +222,17 @@ def episode_map(episode) -> sc.Scene:
     return load_map(episode.scene)
 
 
+def episode_map_unseen(episode) -> bool:
+    """Whether an episode's map is of role "unseen" (held out of training; the `um` split's maps). A map read
+    from the user's own file or folder has no role unless its index gives one: not unseen."""
+    if getattr(episode, "map_file", None):
+        return False
+    try:
+        return map_info(episode.scene).get("role") == "unseen"
+    except KeyError:
+        return False
+
+
 def episode_map_path(episode) -> Path:
     """The file of `episode_map(episode)`."""
     if getattr(episode, "map_file", None):
