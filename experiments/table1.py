@@ -64,6 +64,17 @@ METHODS = [
     ("CMA (learned here), greedy (Par 1, Ser 1), no hints", None, "cma_greedy", 1, 1, "paper", "none", "oracle"),
     ("CMA, ERS (Par 3, Ser 2), sampled", None, "cma", 3, 2, "paper", "L1", "oracle"),
     ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety", None, "cma", 3, 2, "corridor", "L1", "oracle"),
+    # the hint-free twins of the rows above that had none (appended, so the row numbers above stay)
+    ("Surrogate, ERS (Par 3, Ser 2), paper_view safety, no hints", None, "surrogate", 3, 2, "paper_view", "none",
+     "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), paper_view safety, bearing goal, no hints", None, "surrogate", 3, 2,
+     "paper_view", "none", "bearing"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety, no hints", None, "surrogate", 3, 2, "corridor", "none",
+     "oracle"),
+    ("Surrogate, ERS (Par 3, Ser 2), corridor safety, bearing goal, no hints", None, "surrogate", 3, 2, "corridor",
+     "none", "bearing"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, no hints", None, "cma", 3, 2, "paper", "none", "oracle"),
+    ("CMA, ERS (Par 3, Ser 2), sampled, corridor safety, no hints", None, "cma", 3, 2, "corridor", "none", "oracle"),
 ]
 LEGACY_LEVELS = {"L1": "L1_lookahead", "L2": "L2_lookahead"}   # the hint levels under --protocol legacy
 SCORE_FIT = Path("results/cma/score_fit.json")  # written by `python experiments/train_cma.py --fit-score-only`
