@@ -140,8 +140,9 @@ def main():
             label = f"{label} [fitted: {'surrogate + detector' if proposer == 'surrogate' else 'detector'}]"
         run_config = {"method": label, "protocol": args.protocol, "eval": dataclasses.asdict(config), "par": par,
                       "ser": ser, "episodes_per_split": args.episodes, "seed": args.seed,
-                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob),
-                      "knobs": {"file": args.surrogate_params, "applied": applied} if applied else None}
+                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob)}
+        if applied:   # only then: the folders of the hand-set rows resume under the config they were made with
+            run_config["knobs"] = {"file": args.surrogate_params, "applied": applied}
         if len(method) > 8:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
