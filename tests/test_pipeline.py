@@ -63,6 +63,41 @@ def test_reflection_neutral_with_full_anchor_repeats_the_plan():
     np.testing.assert_allclose(rec.candidates[2], rec.candidates[0], atol=1e-5)
 
 
+def _refine_many(params, n=400, target=(500.0, 0, 10.0)):
+    """Round 0 and round 1 candidates of n decisions (blind flight: the target is out of sight), (n, 4, 3) each."""
+    obs, info = make_obs(), make_info(target=target)
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+    rec = jax.vmap(lambda k: decide(k, obs, info, params, pipeline.ScoreParams(), jnp.int32(4), jnp.int32(2)))(keys)
+    return np.asarray(rec.candidates[:, 0]), np.asarray(rec.candidates[:, 1]), np.asarray(obs.position)
+
+
+def test_noop_reflection_returns_the_plan_exactly_while_neutral_shortens_steps():
+    first, refined, pos = _refine_many(SurrogateParams(**proposers.REFLECTION_NOOP))
+    np.testing.assert_array_equal(refined, first)                      # to the bit, every candidate
+    first_n, refined_n, _ = _refine_many(SurrogateParams(**proposers.REFLECTION_NEUTRAL))
+    np.testing.assert_array_equal(first_n, first)                      # the same Explore draws
+    step0 = np.linalg.norm(first_n - pos, axis=-1)
+    step1 = np.linalg.norm(refined_n - pos, axis=-1)
+    # the anchored mean of the plan and a fresh draw (anchor 0.5) is shorter than either, on average
+    # (measured: 7.83 m against 8.38 m over these 1,600 calls; the standard error of the means is ~0.1 m)
+    assert step1.mean() < 0.97 * step0.mean(), (step0.mean(), step1.mean())
+    assert not np.allclose(refined_n, first_n)
+
+
+def test_candidate_correlation_repeats_the_first_call():
+    base, _, _ = _refine_many(SurrogateParams())
+    zero, _, _ = _refine_many(SurrogateParams(candidate_correlation=0.0))
+    np.testing.assert_array_equal(zero, base)                          # 0: the old, independent calls
+    full, _, _ = _refine_many(SurrogateParams(candidate_correlation=1.0))
+    np.testing.assert_array_equal(full[:, :1], base[:, :1])            # call 0 never depends on the knob
+    np.testing.assert_array_equal(full, np.repeat(full[:, :1], 4, axis=1))
+    half, _, _ = _refine_many(SurrogateParams(candidate_correlation=0.5))
+    copies = np.all(half[:, 1:] == half[:, :1], axis=-1)               # (n, 3): call i repeats call 0
+    # a copy with probability 0.5 (an independent draw never lands on call 0's answer exactly); 1,200 calls
+    assert abs(copies.mean() - 0.5) < 0.06, copies.mean()
+    assert np.all(half[:, 1:][~copies] != np.broadcast_to(half[:, :1], half[:, 1:].shape)[~copies])
+
+
 def test_noise_free_correction_aims_at_the_visible_target():
     obs, info = make_obs(), make_info(distractors=((0.0, -50.0, 10.0),))
     params = SurrogateParams(p_correct=1.0, refine_noise_scale=0.0, down_bias=0.0, p_confuse=0.0,

@@ -130,7 +130,7 @@ INVALID = [
     ("[fixed]\nproposer = 'oracle'\n", "unknown proposer 'oracle'"),
     ("[fixed]\nresolution = 300\n", "resolution must be in 1..256"),
     ("[fixed]\nroi = 1.5\n", "roi must be in (0, 1]"),
-    ("[fixed]\nreflection = 'maybe'\n", "reflection must be one of ['helps', 'neutral']"),
+    ("[fixed]\nreflection = 'maybe'\n", "reflection must be one of ['helps', 'neutral', 'noop']"),
     ("[fixed]\nproposer = 'straight'\nreflection = 'neutral'\n", "needs proposer='surrogate'"),
     ("[fixed]\np_max = 2\n[grid]\npar = [1, 3]\n", "par=3 exceeds p_max=2"),
     ("[fixed]\ntemperature = 0.1\n", "configure a real VLM"),

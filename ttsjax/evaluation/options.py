@@ -143,7 +143,9 @@ class RunOptions:
                               "Par, Ser or episode list share them) or legacy (keyed by the episode's position "
                               "in the list); default: the protocol's", choices=("crn", "legacy"))
     no_safety_notice: bool = opt("bool", False, "static", "omit the safety notice from the first prompt")
-    reflection: str = opt("str", "helps", "traced", "surrogate refinement regime", choices=("helps", "neutral"))
+    reflection: str = opt("str", "helps", "traced", "surrogate refinement regime: helps (the defaults), neutral (a "
+                          "fresh draw anchored to the plan) or noop (the plan returned unchanged)",
+                          choices=("helps", "neutral", "noop"))
     depth_backend: str = opt("str", "jax", "static", "jax or mujoco")
     resolution: int = opt("posint", 16, "static", "depth view size (square)")
     engine: str = opt("str", "mjx", "static", "flight physics: mjx (default) or rigid")

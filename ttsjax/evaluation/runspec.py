@@ -112,7 +112,7 @@ def knob_file(args) -> tuple[dict, list[str]]:
     """({knob name: value}, problems) of `args.surrogate_params` (`--surrogate-params FILE`, the knob file
     `ttsjax calibrate` writes; `ttsjax.evaluation.knobs`): {} when no file is given. Problems: the file's
     (unreadable, an unknown knob, a value out of range) and combinations no run can make (surrogate knobs with
-    another proposer or a real VLM, knobs `--reflection neutral` sets)."""
+    another proposer or a real VLM, knobs `--reflection neutral` or `noop` sets)."""
     from ttsjax.evaluation import knobs as K
 
     path = getattr(args, "surrogate_params", None)
@@ -127,12 +127,13 @@ def knob_file(args) -> tuple[dict, list[str]]:
     if surrogate and (getattr(args, "proposer", "surrogate") != "surrogate" or getattr(args, "vlm", None)):
         problems.append(f"--surrogate-params {path}: sets {surrogate[0]}, a knob of the surrogate VLM; it needs "
                         "--proposer surrogate and no --vlm")
-    if getattr(args, "reflection", "helps") == "neutral":
+    regime = getattr(args, "reflection", "helps")
+    if regime != "helps":
         from ttsjax.policy import proposers as P
 
-        clash = [k for k in surrogate if k.split(".", 1)[1] in P.REFLECTION_NEUTRAL]
+        clash = [k for k in surrogate if k.split(".", 1)[1] in P.REFLECTION_REGIMES.get(regime, {})]
         if clash:
-            problems.append(f"--surrogate-params {path}: sets {', '.join(clash)}, which --reflection neutral "
+            problems.append(f"--surrogate-params {path}: sets {', '.join(clash)}, which --reflection {regime} "
                             "sets too (use one or the other)")
     return values, problems
 
@@ -162,8 +163,8 @@ def eval_params(ev, args):
     from ttsjax.policy import proposers as P
 
     params = ev.default_params(args.par, args.ser)
-    if args.proposer == "surrogate" and args.reflection == "neutral" and params.proposer is not None:
-        params = params.replace(proposer=params.proposer.replace(**P.REFLECTION_NEUTRAL))
+    if args.proposer == "surrogate" and args.reflection != "helps" and params.proposer is not None:
+        params = params.replace(proposer=params.proposer.replace(**P.REFLECTION_REGIMES[args.reflection]))
     from_file, problems = knob_file(args)
     if problems:
         raise SettingsError(problems[0])

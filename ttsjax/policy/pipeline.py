@@ -67,6 +67,24 @@ def call_keys(key, n: int, streams: str):
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n, dtype=jnp.uint32))
 
 
+# The stream of the candidate-correlation draws (`explore_keys`): never a call index (p_max is small)
+CORRELATION_STREAM = 2**31 - 1
+
+
+def explore_keys(k_explore, p_max: int, streams: str, proposer_params):
+    """(p_max, 2) keys of the Explore calls: `call_keys`, except that where the proposer's parameters have a
+    `candidate_correlation` rho (the surrogate's), each call after the first takes the first call's key with
+    probability rho (a uniform draw per call from `fold_in(k_explore, CORRELATION_STREAM)`), so it repeats the first
+    answer. rho = 0 leaves every key as `call_keys` gives it; call 0, hence the single pass, never depends on rho."""
+    keys = call_keys(k_explore, p_max, streams)
+    rho = getattr(proposer_params, "candidate_correlation", None)
+    if rho is None or p_max == 1:
+        return keys
+    u = jax.random.uniform(jax.random.fold_in(k_explore, CORRELATION_STREAM), (p_max,))
+    copy = (u < rho) & (jnp.arange(p_max) > 0)
+    return jnp.where(copy[:, None], keys[0][None], keys)
+
+
 @struct.dataclass
 class DecisionRecord:
     """One decision. candidates (s_max, p_max, 3): round 0 is Explore, round r the r-th refinement (rounds
@@ -92,7 +110,7 @@ def explore_refine_select(key, obs, info, goal, proposer, proposer_params, score
     valid = jnp.arange(p_max) < par
     k_explore, k_refine = jax.random.split(key)
     first, tok0 = jax.vmap(lambda k: proposer.propose(k, obs, info, proposer_params))(
-        call_keys(k_explore, p_max, config.streams))
+        explore_keys(k_explore, p_max, config.streams, proposer_params))
     tokens = jnp.sum(jnp.where(valid, tok0, 0))
 
     def round_step(carry, xs):

@@ -137,7 +137,12 @@ class SurrogateParams:
     surface is shortened to stop `avoid_margin` short of it; otherwise the answer is a fresh sample pulled
     toward the plan under review with weight `anchor` (anchor = 1: the plan is repeated). "Reflection is
     neutral" is p_correct = p_avoid = 0 (answers are new draws of the same distribution, anchored);
-    "reflection helps" is p_correct, p_avoid > 0.
+    "reflection helps" is p_correct, p_avoid > 0. The anchored draw of a neutral round shortens steps (the mean of
+    two displacements in different directions is shorter than either): "reflection is a no-op"
+    (`REFLECTION_NOOP`: p_correct = p_avoid = 0, anchor = 1) returns the plan under review unchanged, exactly.
+    Candidate correlation: with probability `candidate_correlation` each Explore call after the first repeats the
+    first call's answer (its random draws; `ttsjax.policy.pipeline.explore_keys`): 0 (the default) gives Par
+    independent calls, 1 Par copies of one answer (a model whose sampling has collapsed onto one mode).
     Tokens per call: prompt = prompt_text_tokens + n_views * image_tokens + history_tokens * step
     (+ quote_tokens in a refinement prompt); completion = completion_tokens.
     """
@@ -173,9 +178,15 @@ class SurrogateParams:
     recog_vis_power: jax.Array = knob(1.0, NON_NEGATIVE)
     confuse_power: jax.Array = knob(1.0, NON_NEGATIVE)
     unseen_px_factor: jax.Array = knob(1.0, POSITIVE)
+    candidate_correlation: jax.Array = knob(0.0, PROBABILITY)
 
 
 REFLECTION_NEUTRAL = dict(p_correct=0.0, p_avoid=0.0, refine_noise_scale=1.0)
+# A refinement that returns the plan unchanged: anchor = 1 makes the anchored answer 1 * plan + 0 * fresh draw,
+# which is the plan to the bit (the fresh draw is finite); refine_noise_scale is then unused.
+REFLECTION_NOOP = dict(p_correct=0.0, p_avoid=0.0, anchor=1.0)
+# `--reflection` regimes and the knobs each sets ("helps": the defaults)
+REFLECTION_REGIMES = {"helps": {}, "neutral": REFLECTION_NEUTRAL, "noop": REFLECTION_NOOP}
 
 
 def _unit(v, eps=1e-6):

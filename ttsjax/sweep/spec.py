@@ -373,16 +373,18 @@ def _combination_problems(settings: dict) -> list[str]:
             out.append(f"{key}={settings[key]} exceeds {top}={settings[top]}")
     knobs = [k for k in settings if knob_family(k) == "surrogate"]
     host = settings.get("vlm") is not None
-    if settings["reflection"] == "neutral" and (settings["proposer"] != "surrogate" or host):
-        out.append("reflection='neutral' is a regime of the surrogate VLM; it needs proposer='surrogate' and no vlm")
+    regime = settings["reflection"]
+    if regime != "helps" and (settings["proposer"] != "surrogate" or host):
+        out.append(f"reflection={regime!r} is a regime of the surrogate VLM; it needs proposer='surrogate' and no vlm")
     if knobs and (settings["proposer"] != "surrogate" or host):
         out.append(f"{', '.join(knobs)}: knobs of the surrogate VLM; they need proposer='surrogate' and no vlm")
-    if knobs and settings["reflection"] == "neutral":
+    if knobs and regime != "helps":
         from ttsjax.policy import proposers as P
 
-        clash = [k for k in knobs if k[len("surrogate."):] in P.REFLECTION_NEUTRAL]
+        sets = P.REFLECTION_REGIMES.get(regime, {})
+        clash = [k for k in knobs if k[len("surrogate."):] in sets]
         if clash:
-            out.append(f"reflection='neutral' sets {', '.join(sorted(P.REFLECTION_NEUTRAL))}; "
+            out.append(f"reflection={regime!r} sets {', '.join(sorted(sets))}; "
                        f"{', '.join(clash)} contradicts it (set one or the other)")
     detector_knobs = [k for k in settings if knob_family(k) == "detector"]
     if detector_knobs:
