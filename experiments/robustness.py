@@ -140,35 +140,45 @@ def run(a, argv=None) -> int:
     from ttsjax.calibrate import space as SP
     from ttsjax.calibrate import targets as T
     from ttsjax.evaluation import runspec
+    from ttsjax.evaluation.options import SettingsError
 
     log = (lambda line: None) if a.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     check_numbers(a)
     targets = restricted_targets(T.load_targets(a.targets), a.fit_splits)
-    dims = SP.parse_knobs(a.prior_knobs)
+    try:
+        dims = SP.parse_knobs(a.prior_knobs)
+    except SettingsError as e:
+        raise R.RobustnessError(str(e).replace("--knobs", "--prior-knobs", 1)) from None
     runspec.resolve_splits(a.split)
     out = Path(a.out or ROOT / "results" / "robustness" / a.name)
     plan = {k: v for k, v in vars(a).items() if k not in ("out", "overwrite", "quiet", "name")}
     plan["conclusions"] = [dataclasses.asdict(c) for c in R.CONCLUSIONS]
     R.check_folder(out, plan, a.overwrite, "robustness")
-    out.mkdir(parents=True, exist_ok=True)
     command = "python experiments/robustness.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    R.write_json(out / "config.json", {"kind": "robustness", "command": command, "plan": plan,
-                                       "targets_text": targets.text})
-    t_all = time.perf_counter()
 
-    if a.calibration:
+    def start_folder():
+        out.mkdir(parents=True, exist_ok=True)
+        R.write_json(out / "config.json", {"kind": "robustness", "command": command, "plan": plan,
+                                           "targets_text": targets.text})
+
+    t_all = time.perf_counter()
+    if a.calibration:      # the ensemble is known before anything is written
         cal = Path(a.calibration)
         gens = fit.load_generations(cal)
         cfg = R.read_json(cal / "config.json") or {}
         per = cfg.get("episodes_per_split")
         if not gens or not per:
-            raise R.RobustnessError(f"--calibration {cal}: no finished generation (or no episodes_per_split)")
+            raise R.RobustnessError(f"--calibration {cal}: no finished generation (or no episodes_per_split in its "
+                                    "config.json)")
         n = {s: per for s in targets.splits}
         kept = R.from_generations(gens, targets.targets, n, a.tolerance_scale)
         screen = {"screened": sum(len(g["population"]) for g in gens), "kept": len(kept), "episodes_per_split": n,
-                  "wall_s": 0.0, "start": cfg.get("start")}
+                  "wall_s": 0.0, "start": cfg.get("start"),
+                  "draws": [{"consistency": R.consistency(targets.targets, m.get("metrics") or {}, n,
+                                                          a.tolerance_scale)} for g in gens for m in g["population"]]}
         start = cfg.get("start") or {}      # the calibration's start: the reference row
     else:
+        start_folder()
         kept, screen = screen_prior(a, out, targets, dims, log)
         start = screen["start"]
     if not kept:
@@ -176,6 +186,8 @@ def run(a, argv=None) -> int:
         raise R.RobustnessError(f"empty ensemble: none of the {screen['screened']} settings screened meets the "
                                 f"targets within --tolerance-scale {a.tolerance_scale:g} (closest: {best:.2f} times "
                                 "its tolerance); raise --tolerance-scale or --candidates, or widen the prior")
+    if a.calibration:
+        start_folder()
     ensemble = kept[: a.settings]
     if len(ensemble) < a.settings:
         log(f"warning: only {len(ensemble)} of the {screen['screened']} settings screened are consistent "

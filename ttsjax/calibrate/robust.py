@@ -340,8 +340,19 @@ def run_chunks(folder: Path, label: str, settings: list[dict], chunk: int, compu
     return docs
 
 
+# plan keys that change no chunk's content (chunk files are recognised by their settings): a rerun may change them
+PLAN_IGNORED = frozenset({"settings", "tolerance_scale", "bootstrap", "candidates"})
+
+
+def same_plan(stored: dict, plan: dict) -> list[str]:
+    """The plan keys that differ (`PLAN_IGNORED` aside)."""
+    plan = jsonable(plan)
+    return sorted(k for k in set(plan) | set(stored) if k not in PLAN_IGNORED and plan.get(k) != stored.get(k))
+
+
 def check_folder(out: Path, plan: dict, overwrite: bool, kind: str) -> None:
-    """Refuse a folder that holds another run of this tool (its config.json "plan" differs) or other files."""
+    """Refuse a folder that holds another run of this tool (its config.json "plan" differs beyond `PLAN_IGNORED`)
+    or other files; with `overwrite`, remove a run of this tool first."""
     import shutil
 
     cfg = out / "config.json"
@@ -359,8 +370,7 @@ def check_folder(out: Path, plan: dict, overwrite: bool, kind: str) -> None:
         if any(out.iterdir()):
             raise RobustnessError(f"{out} is not empty and holds no {kind} run; choose another --out")
         return
-    if stored.get("kind") != kind or stored.get("plan") != jsonable(plan):
-        diff = sorted(k for k in set(plan) | set(stored.get("plan") or {})
-                      if jsonable(plan.get(k)) != (stored.get("plan") or {}).get(k))
+    diff = same_plan(stored.get("plan") or {}, plan) if stored.get("kind") == kind else []
+    if stored.get("kind") != kind or diff:
         raise RobustnessError(f"{out} holds another {kind} run (differs in {', '.join(diff) or 'kind'}); rerun it "
                               "with its own settings, choose another --out, or pass --overwrite")
