@@ -4,8 +4,8 @@ effect on common random numbers, flown as batched programs.
 
 A *conclusion* is a paired difference of success rates, B - A in points, on the same episodes and random draws
 (`EvalConfig.streams = "crn"`): e.g. ERS (Par 3, Ser 2) minus the single pass under `paper` safety. Its *arms*
-are grouped by their static settings (safety, goal mode); each group is one compiled program (`p_max` / `s_max`
-its arms' largest Par / Ser) and a chunk of settings is one `Evaluator.run_many` call per group, every (setting,
+are grouped by their static settings (safety, goal mode) and their Par and Ser; each group is one compiled program
+(`p_max` / `s_max` its Par / Ser: an arm never pays for another's calls) and a chunk of settings is one `Evaluator.run_many` call per group, every (setting,
 arm) pair a slot configuration, as `ttsjax sweep` and `ttsjax calibrate` run theirs.
 
 The *ensemble* (`consistency`, `from_generations`, `prior_draws`): knob settings whose single pass (the
@@ -60,8 +60,10 @@ class Arm:
         return f"{self.safety}-{self.goal_mode}-p{self.par}s{self.ser}-{self.reflection}"
 
     @property
-    def group(self) -> tuple[str, str]:
-        return self.safety, self.goal_mode
+    def group(self) -> tuple:
+        """The compiled program it runs in: its static settings and its own Par / Ser as the maxima (arms of
+        other Par or Ser in one program would pay for its largest Par x Ser on every decision)."""
+        return self.safety, self.goal_mode, self.par, self.ser
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,13 +136,13 @@ class ConclusionBench:
         for arm in conclusion_arms(self.conclusions):
             groups.setdefault(arm.group, []).append(arm)
         self.groups, self.base, self.configs = groups, {}, {}
-        for (safety, goal), arms in groups.items():
+        for (safety, goal, _par, _ser), arms in groups.items():
             args = argparse.Namespace(**{**vars(run_args), "safety": safety, "goal_mode": goal})
             n_items = max_settings * len(arms) * len(self.episodes)
             config = runspec.eval_config(args, n_items, max(a.par for a in arms), max(a.ser for a in arms))
             if config not in evaluators:
                 evaluators[config] = EV.Evaluator(config)
-            self.configs[(safety, goal)] = config
+            self.configs[arms[0].group] = config
             for arm in arms:
                 a = argparse.Namespace(**{**vars(args), "par": arm.par, "ser": arm.ser, "reflection": "helps"})
                 self.base[arm] = (evaluators[config], runspec.eval_params(evaluators[config], a))
