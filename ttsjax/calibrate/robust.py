@@ -5,8 +5,9 @@ effect on common random numbers, flown as batched programs.
 A *conclusion* is a paired difference of success rates, B - A in points, on the same episodes and random draws
 (`EvalConfig.streams = "crn"`): e.g. ERS (Par 3, Ser 2) minus the single pass under `paper` safety. Its *arms*
 are grouped by their static settings (safety, goal mode) and their Par and Ser; each group is one compiled program
-(`p_max` / `s_max` its Par / Ser: an arm never pays for another's calls) and a chunk of settings is one `Evaluator.run_many` call per group, every (setting,
-arm) pair a slot configuration, as `ttsjax sweep` and `ttsjax calibrate` run theirs.
+(`p_max` / `s_max` its Par / Ser: an arm never pays for another's calls), and a chunk of settings is one
+`Evaluator.run_many` call per group, every (setting, arm) pair a slot configuration, as `ttsjax sweep` and
+`ttsjax calibrate` run theirs.
 
 The *ensemble* (`consistency`, `from_generations`, `prior_draws`): knob settings whose single pass (the
 calibration's row: Par 1, Ser 1, the baseline protocol; `ttsjax.calibrate.fit.Simulator`) meets every target of
