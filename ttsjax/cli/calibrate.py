@@ -46,6 +46,11 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the calibration in --out")
     p.add_argument("--overwrite", action="store_true", help="replace the calibration in --out")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--from-record", default=None, metavar="RUN_DIR",
+                   help="instead of fitting to target metrics, estimate the knobs from the recorded calls of a "
+                        "run made with --vlm openai (docs/record_fit.md); --out defaults to RUN_DIR/record_fit")
+    p.add_argument("--bootstrap", type=positive_int, default=200,
+                   help="with --from-record: bootstrap draws (over episodes) for the intervals")
     p.set_defaults(func=cmd_calibrate)
     return p
 
@@ -74,7 +79,24 @@ def setup_from_args(args):
                  decision_time=args.decision_time)
 
 
+def cmd_from_record(args) -> int:
+    """`ttsjax calibrate --from-record RUN_DIR`: knobs from a real VLM's record (ttsjax.calibrate.record_fit)."""
+    setup_jax()
+    from ttsjax.calibrate import record_fit
+
+    log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    report = record_fit.fit_record(args.from_record, args.out, bootstrap=args.bootstrap, seed=args.seed, log=log)
+    print((Path(report["out"]) / "record_fit.md").read_text().rstrip())
+    used = sum(report["replies_used"][k] for k in ("first_pass", "refine"))
+    print(f"\nfitted knobs: {Path(report['out']) / 'fitted_knobs.json'} ({used} replies used, "
+          f"{sum(report['excluded'].values())} excluded); simulate this VLM with: ttsjax run --surrogate-params "
+          f"{Path(report['out']) / 'fitted_knobs.json'}")
+    return 0
+
+
 def cmd_calibrate(args) -> int:
+    if args.from_record is not None:
+        return cmd_from_record(args)
     try:
         import cma  # noqa: F401
     except ImportError:
