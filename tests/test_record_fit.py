@@ -116,9 +116,11 @@ def test_bad_run_folders_are_one_line_errors(tmp_path, capsys):
 
 # ---- the recipe end to end (slow) ---------------------------------------------------------------------------
 
+# the server's hidden knobs (every other knob at its default). recog_px50 5 (default 12) so that enough replies
+# see the target for bearing_noise; its own value and p_confuse are reported but not identified at this size
 HIDDEN = {"bearing_noise": 0.1, "blind_bearing_noise": 0.35, "p_follow_hint": 0.5, "step_median": 6.0,
-          "step_sigma": 0.25, "down_bias": 1.6, "p_avoid": 0.3}
-# bound on the 95 % interval's half-width: an estimate this loose says nothing about the knob
+          "step_sigma": 0.25, "down_bias": 1.6, "p_avoid": 0.3, "recog_px50": 5.0}
+# recovered knob -> bound on its 95 % interval's half-width (an estimate this loose says nothing about the knob)
 INFORMATIVE = {"bearing_noise": 0.06, "blind_bearing_noise": 0.12, "p_follow_hint": 0.2, "step_median": 1.0,
                "step_sigma": 0.1, "down_bias": 0.6, "p_avoid": 0.12}
 
@@ -160,17 +162,35 @@ def _recipe(tmp_path, splits, n, decisions, bootstrap):
     return report, sent
 
 
-@pytest.mark.slow
-def test_recipe_recovers_hidden_knobs(tmp_path):
-    report, sent = _recipe(tmp_path, "ci_ts,ci_uo", 8, 30, 100)
+def _check(report, sent, names, loosen=1.0):
     ex = report["excluded"]
-    assert ex["usage_missing"] == sent["no_usage"] and ex["no_waypoint"] == sent["garbled"] > 0
-    for name, hidden in HIDDEN.items():
+    assert ex["usage_missing"] == sent["no_usage"] > 0 and ex["no_waypoint"] == sent["garbled"] > 0
+    for name in names:
+        hidden = HIDDEN[name]
         e = report["estimates"][name]
+        assert e["ci"] is not None, (name, e)
         lo, hi = e["ci"]
         se = (hi - lo) / (2 * 1.96)
-        assert (hi - lo) / 2 < INFORMATIVE[name], (name, e)
+        assert (hi - lo) / 2 < INFORMATIVE[name] * loosen, (name, e)
         assert abs(e["value"] - hidden) <= max(3 * se, 1e-3), (name, hidden, e)
+
+
+@pytest.mark.slow
+def test_recipe_recovers_hidden_knobs(tmp_path):
+    """16 episodes (ci_ts + ci_uo), up to 30 decisions, Par 3, Ser 2: ~450 first-pass replies in the fit."""
+    report, sent = _recipe(tmp_path, "ci_ts,ci_uo", 8, 30, 100)
+    _check(report, sent, INFORMATIVE)
     knobs = json.loads((tmp_path / "run" / "record_fit" / "fitted_knobs.json").read_text())["surrogate"]
     assert math.isclose(knobs["down_bias"] * knobs["notice_factor"], report["estimates"]["drop"]["value"],
                         rel_tol=1e-6)
+    assert knobs["vlm_px"] == 64.0 and set(INFORMATIVE) <= set(knobs)
+    # not identified here: a wide interval, and kept out of the knob file when its case is rare
+    assert report["estimates"]["p_confuse"]["cases"] < 30 and "p_confuse" not in knobs
+
+
+def test_recipe_small(tmp_path):
+    """The same recipe at a small size (the 8 ci_ts episodes, 10 decisions, 30 bootstrap draws): the knobs of
+    the commonest cases (blind and hinted replies, refinements), intervals twice as loose allowed. (Fewer
+    episodes make the bootstrap over episodes itself unreliable: 4 clusters understate the sampling error.)"""
+    report, sent = _recipe(tmp_path, "ci_ts", 8, 10, 30)
+    _check(report, sent, ["blind_bearing_noise", "p_follow_hint", "p_avoid"], loosen=2.0)

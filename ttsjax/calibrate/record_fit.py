@@ -58,6 +58,7 @@ from ttsjax.sim import frames
 RECORD_NAME = "vlm_calls.jsonl.gz"
 NEAR_TARGET = 5.0          # m: horizontal distance under which the bearing to the target is undefined
 VERTICAL = 0.05            # m: a reply whose horizontal length is below this is vertical
+NEAR_OBSTACLE = 6.0       # m: free distance under which a direction counts as blocked (detours)
 ROOM = 5.0                 # m beyond the step cap a blind reply needs free for its length to be uncut
 CASES = ("T", "D", "H", "B", "U")
 # (name in the fit vector, transform to the model value, its inverse)
@@ -173,7 +174,9 @@ def _features_fn(vlm_px: float):
         px_t, vf_t = seen(info.target_points, info.target_points_valid, info.target_size, info.target)
         px_d, vf_d = jax.vmap(seen)(info.distractor_points, info.distractor_points_valid, info.distractor_size,
                                     info.distractors)
-        return px_t, vf_t, px_d, vf_d, proposers.free_distance(obs, dirs)
+        around = jnp.linspace(0.0, 2 * jnp.pi, 36, endpoint=False)
+        ring = jnp.stack([jnp.cos(around), jnp.sin(around), jnp.zeros_like(around)], -1)   # (36, 3) horizontal
+        return px_t, vf_t, px_d, vf_d, proposers.free_distance(obs, dirs), proposers.free_distance(obs, ring).min()
     return jax.jit(one)
 
 
@@ -189,7 +192,7 @@ def features(rows: list, run: dict) -> dict:
         by_decision.setdefault((r["episode_id"], r["step"]), []).append(k)
     n, dmax = len(rows), states.config.max_distractors
     out = {k: np.zeros(n) for k in ("phi", "h", "dz", "theta_t", "dist_t", "px_t", "vf_t", "theta_b", "free",
-                                    "theta_h")}
+                                    "fan", "theta_h")}
     out.update({k: np.zeros((n, dmax)) for k in ("theta_d", "px_d", "vf_d", "sim_d")})
     out["valid_d"] = np.zeros((n, dmax), bool)
     out["hint"] = np.array([r["hint"] for r in rows], object)
@@ -202,7 +205,8 @@ def features(rows: list, run: dict) -> dict:
                                                      np.zeros(len(ks))], [[1.0, 0.0, 0.0]])
         obs = states.observation(eid, pos, yaw, step, r0["hint"])
         info = states.info(eid)
-        px_t, vf_t, px_d, vf_d, free = (np.asarray(a, float) for a in fn(obs, info, jnp.asarray(dirs, jnp.float32)))
+        px_t, vf_t, px_d, vf_d, free, fan = (np.asarray(a, float)
+                                             for a in fn(obs, info, jnp.asarray(dirs, jnp.float32)))
         ep, arr = run["episodes"][eid], states.arrays(eid)
         rel_t = np.asarray(arr.target, float) - pos
         rel_d = np.asarray(arr.distractors, float) - pos
@@ -212,7 +216,7 @@ def features(rows: list, run: dict) -> dict:
             out["phi"][k] = math.atan2(world[j, 1], world[j, 0])
             out["h"][k], out["dz"][k] = horiz[j], world[j, 2]
             out["theta_t"][k], out["dist_t"][k] = math.atan2(rel_t[1], rel_t[0]), float(np.hypot(*rel_t[:2]))
-            out["px_t"][k], out["vf_t"][k], out["free"][k] = px_t, vf_t, free[j]
+            out["px_t"][k], out["vf_t"][k], out["free"][k], out["fan"][k] = px_t, vf_t, free[j], fan
             out["theta_b"][k] = math.atan2(bearing[1], bearing[0])
             out["theta_h"][k] = yaw + hint_angle
             out["theta_d"][k] = np.arctan2(rel_d[:, 1], rel_d[:, 0])
@@ -255,7 +259,9 @@ def _recognised(px, vf, px50, scale):
 
 
 def case_likelihoods(f: dict, p: dict) -> dict:
-    """Per row and case (CASES), prior weight times density of the reply (a vertical reply: probability)."""
+    """Per row and case (CASES), prior weight times density of the reply. A vertical reply (no horizontal
+    move) is a probability: following a take off / landing hint when it goes that way, else a move of no length
+    (an obstacle ahead, the target reached) in any case but H, assumed equally likely in each."""
     vertical = f["h"] < VERTICAL
     rho = _recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
     q = p["p_confuse"] * np.clip(f["sim_d"], 0, 1) * _recognised(f["px_d"], f["vf_d"], p["recog_px50"],
@@ -266,17 +272,20 @@ def case_likelihoods(f: dict, p: dict) -> dict:
     vhint = np.isin(f["hint"], ("take off", "landing"))
     ph = np.where(hinted, p["p_follow_hint"], 0.0)
     keep = 1.0 - p["p_other"]
-    sb, sh = p["bearing_noise"], p["sigma_hint"]
+    sb, sh, sn = p["bearing_noise"], p["sigma_hint"], p["blind_bearing_noise"]
     f_t = _wn(f["phi"] - f["theta_t"], sb)
     f_d = np.sum(share_d * _wn(f["phi"][:, None] - f["theta_d"], sb), axis=1)
     f_h = np.where(vhint, 0.0, _wn(f["phi"] - f["theta_h"], sh))
-    f_b = _wn(f["phi"] - f["theta_b"], p["blind_bearing_noise"])
-    angular = ~vertical
-    out = {"T": keep * (1 - big_q) * rho * f_t * angular,
-           "D": keep * big_q * f_d * angular,
-           "H": keep * (1 - big_q) * (1 - rho) * ph * np.where(vertical, vhint.astype(float), f_h),
-           "B": keep * (1 - big_q) * (1 - rho) * (1 - ph) * f_b * angular,
-           "U": p["p_other"] / (2 * np.pi) * angular + 1e-9 * vertical}
+    f_b = _wn(f["phi"] - f["theta_b"], sn)
+    up = np.where(f["hint"] == "take off", f["dz"] > 0, f["dz"] < 0)
+    hint_move = vertical & vhint & up               # a vertical reply the way the hint says
+    still = vertical & ~hint_move                   # a vertical reply of no length: 1 in each case but H
+    ang = (~vertical).astype(float)
+    out = {"T": keep * (1 - big_q) * rho * (f_t * ang + still),
+           "D": keep * big_q * (f_d * ang + still),
+           "H": keep * (1 - big_q) * (1 - rho) * ph * np.where(vertical, hint_move.astype(float), f_h),
+           "B": keep * (1 - big_q) * (1 - rho) * (1 - ph) * (f_b * ang + still),
+           "U": p["p_other"] * (ang / (2 * np.pi) + still)}
     return out
 
 
@@ -348,9 +357,11 @@ def fit_drop(drop) -> float:
 
 def refinement_stats(rows: list) -> dict:
     """Share of refinements that keep or shorten the plan, and the slope of the reply on the plan among the rest
-    (within each decision and round)."""
+    (within each decision and round); on plans with a horizontal move (a vertical answer to a vertical plan is
+    collinear with it whatever the refinement did)."""
     kept = shortened = 0
     changed: dict = {}
+    rows = [r for r in rows if np.hypot(r["plan"][0], r["plan"][1]) >= VERTICAL]
     for r in rows:
         p, y = r["plan"], r["body"]
         if np.max(np.abs(y - p)) <= 0.011:
@@ -398,8 +409,11 @@ def _subset(f: dict, idx) -> dict:
     return {k: v[idx] for k, v in f.items()}
 
 
-def estimate(f: dict, rows: list, propose_idx: np.ndarray, refine_rows: list, notice: bool, start=None) -> dict:
-    """Every estimate from the first-pass rows `propose_idx` of features `f` and the refinement rows."""
+def estimate(f: dict, rows: list, propose_idx: np.ndarray, refine_rows: list, notice: bool, start=None,
+             copy=None) -> dict:
+    """Every estimate from the first-pass rows `propose_idx` of features `f` and the refinement rows. `copy`
+    (one label per entry of propose_idx): which bootstrap copy of its episode a row belongs to (the parallel
+    candidates of one request are the rows of one decision within one copy)."""
     fp = _subset(f, propose_idx)
     p = fit_mixture(fp, start)
     resp = responsibilities(fp, p)
@@ -411,7 +425,7 @@ def estimate(f: dict, rows: list, propose_idx: np.ndarray, refine_rows: list, no
     drop = fit_drop(-fp["dz"][use]) if use.sum() >= 5 else math.nan
     groups: dict = {}
     for k, i in enumerate(propose_idx):
-        groups.setdefault((rows[i]["episode_id"], rows[i]["step"]), []).append(k)
+        groups.setdefault((0 if copy is None else copy[k], rows[i]["episode_id"], rows[i]["step"]), []).append(k)
     corr = candidate_correlation(fp, resp, [], list(groups.values()))
     ref = refinement_stats(refine_rows)
     nf = proposers.SurrogateParams().notice_factor
@@ -421,9 +435,17 @@ def estimate(f: dict, rows: list, propose_idx: np.ndarray, refine_rows: list, no
             "candidate_angle_correlation": corr["angle_correlation"],
             "_n": {"first_pass": int(len(propose_idx)), "steps": int(use.sum()), "refine": ref["n"],
                    "pairs": corr["pairs"], "target_cases": float(resp["T"].sum()),
-                   "blind_cases": float((resp["B"] + resp["H"]).sum()), "confused_cases": float(resp["D"].sum())},
+                   "blind_cases": float((resp["B"] + resp["H"]).sum()), "confused_cases": float(resp["D"].sum()),
+                   "hinted_blind": float(((resp["B"] + resp["H"]) * (fp["hint"] != "none")).sum())},
             "_resp": resp, "_refine": ref}
 
+
+MIN_CASES = 30   # replies (expected, from the mixture) a case needs before its estimates go into the knob file
+# which case count each estimate rests on
+RESTS_ON = {"bearing_noise": "target_or_look_alike", "recog_px50": "target", "recog_px_scale": "target",
+            "p_confuse": "look_alike", "blind_bearing_noise": "blind", "p_follow_hint": "hinted_blind",
+            "step_median": "steps", "step_sigma": "steps", "down_bias": "steps", "drop": "steps",
+            "p_avoid": "refine", "anchor_slope": "refine", "candidate_angle_correlation": "pairs"}
 
 # What each estimate is, and whether it goes into the knob file
 ESTIMATES = {
@@ -465,6 +487,12 @@ def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, lo
     near = f["dist_t"] < NEAR_TARGET
     excluded["near_target"] = int(np.sum(near[propose_idx]))
     propose_idx = propose_idx[~near[propose_idx]]
+    # at a decision with an obstacle nearer than NEAR_OBSTACLE in some horizontal direction, a reply may be a
+    # detour around it: its angle says nothing about the bearing noises. Chosen by the state, not by the reply
+    # (excluding detour-like replies only would bias the shares of the cases)
+    detour = f["fan"] < NEAR_OBSTACLE
+    excluded["near_obstacle"] = int(np.sum(detour[propose_idx]))
+    propose_idx = propose_idx[~detour[propose_idx]]
     notice = bool(run["record"].header.get("safety_notice", True))
     point = estimate(f, rows, propose_idx, refine_rows, notice)
     log("point estimate done; bootstrap over episodes")
@@ -477,16 +505,17 @@ def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, lo
     for _ in range(bootstrap):
         pick = rng.choice(len(eps), len(eps))
         idx = np.concatenate([by_ep_p[eps[i]] for i in pick])
+        copy = np.concatenate([np.full(len(by_ep_p[eps[i]]), c) for c, i in enumerate(pick)])
         if len(idx) < 20:
             continue
-        rrows = [r for i in pick for r in by_ep_r[eps[i]]]
-        # a resampled episode appears twice: its rows keep their decision keys, so pairs stay within a request
-        draws.append(estimate(f, rows, idx, rrows, notice, start))
+        # a refinement's statistic pairs candidates within (episode, step, round): a copy gets its own step keys
+        rrows = [{**r, "step": (c, r["step"])} for c, i in enumerate(pick) for r in by_ep_r[eps[i]]]
+        draws.append(estimate(f, rows, idx, rrows, notice, start, copy))
     report = _report(run, run_dir, point, draws, excluded, rows, f, propose_idx)
     out = Path(out_dir) if out_dir else Path(run_dir) / "record_fit"
     out.mkdir(parents=True, exist_ok=True)
     knobs = {ESTIMATES[k][0]: v for k, v in report["estimates"].items()
-             if ESTIMATES[k][0] and v["value"] is not None}
+             if ESTIMATES[k][0] and v["value"] is not None and v["cases"] >= MIN_CASES}
     knobs = {k: _clip(k, v["value"]) for k, v in knobs.items()}
     knobs["surrogate.vlm_px"] = float(run["record"].header.get("image_size", 256))
     if notice:
@@ -518,6 +547,10 @@ def _json_default(o):
 
 
 def _report(run, run_dir, point, draws, excluded, rows, f, propose_idx) -> dict:
+    n = point["_n"]
+    cases = {"target": n["target_cases"], "look_alike": n["confused_cases"],
+             "target_or_look_alike": n["target_cases"] + n["confused_cases"], "blind": n["blind_cases"],
+             "hinted_blind": n["hinted_blind"], "steps": n["steps"], "refine": n["refine"], "pairs": n["pairs"]}
     est = {}
     for k, (_, what) in ESTIMATES.items():
         v = point.get(k, math.nan)
@@ -525,7 +558,10 @@ def _report(run, run_dir, point, draws, excluded, rows, f, propose_idx) -> dict:
         ok = np.isfinite(v)
         est[k] = {"value": float(v) if ok else None,
                   "ci": [float(np.quantile(vals, 0.025)), float(np.quantile(vals, 0.975))] if ok and len(vals) > 9
-                  else None, "what": what, "knob": ESTIMATES[k][0]}
+                  else None, "what": what, "knob": ESTIMATES[k][0],
+                  "cases": float(cases.get(RESTS_ON.get(k, "blind"), 0.0))}
+        if est[k]["knob"] and est[k]["cases"] < MIN_CASES:
+            est[k]["knob_file"] = f"not written: {est[k]['cases']:.0f} replies of its case (< {MIN_CASES})"
     fp = _subset(f, propose_idx)
     resp = point["_resp"]
     bins = [0, 2, 4, 8, 16, 32, 64, 1e9]
@@ -562,12 +598,15 @@ def _report(run, run_dir, point, draws, excluded, rows, f, propose_idx) -> dict:
 def markdown(report: dict) -> str:
     lines = [f"# Record fit: {report['model']} ({report['run']})", "",
              f"{report['episodes']} episodes; replies used: {report['replies_used']}; bootstrap over episodes: "
-             f"{report['bootstrap']} draws.", "", "| estimate | value | 95 % interval | knob | what |",
-             "|---|---|---|---|---|"]
+             f"{report['bootstrap']} draws.", "", "| estimate | value | 95 % interval | replies | knob | what |",
+             "|---|---|---|---|---|---|"]
     for k, e in report["estimates"].items():
         v = "n/a" if e["value"] is None else f"{e['value']:.4g}"
         ci = "n/a" if e["ci"] is None else f"[{e['ci'][0]:.4g}, {e['ci'][1]:.4g}]"
-        lines.append(f"| {k} | {v} | {ci} | {e['knob'] or '(report only)'} | {e['what']} |")
+        knob = e["knob"] or "(report only)"
+        if "knob_file" in e:
+            knob += f" ({e['knob_file']})"
+        lines.append(f"| {k} | {v} | {ci} | {e['cases']:.0f} | {knob} | {e['what']} |")
     lines += ["", "Excluded replies (counted, not used):", "", "| reason | replies |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in report["excluded"].items()]
     lines += ["", "First-pass replies by the target's apparent size:", "",
