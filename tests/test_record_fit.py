@@ -29,8 +29,8 @@ def _synthetic(rng, n, p):
          "theta_t": rng.uniform(-np.pi, np.pi, n), "theta_d": rng.uniform(-np.pi, np.pi, (n, d)),
          "theta_b": rng.uniform(-np.pi, np.pi, n), "theta_h": rng.uniform(-np.pi, np.pi, n),
          "hint": rng.choice(np.array(["none", "cruise", "left", "take off"], object), n), "h": np.full(n, 8.0)}
-    rho = record_fit._recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
-    q = p["p_confuse"] * f["sim_d"] * record_fit._recognised(f["px_d"], f["vf_d"], p["recog_px50"],
+    rho = record_fit.recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
+    q = p["p_confuse"] * f["sim_d"] * record_fit.recognised(f["px_d"], f["vf_d"], p["recog_px50"],
                                                              p["recog_px_scale"]) * f["valid_d"]
     phi = np.zeros(n)
     for i in range(n):
@@ -47,7 +47,7 @@ def _synthetic(rng, n, p):
             phi[i] = f["theta_h"][i] + p["sigma_hint"] * rng.normal()
         else:
             phi[i] = f["theta_b"][i] + p["blind_bearing_noise"] * rng.normal()
-    f["phi"] = record_fit._wrap(phi)
+    f["phi"] = record_fit.wrap_angle(phi)
     return f
 
 

@@ -74,7 +74,7 @@ class RecordFitError(SettingsError):
 
 def load_run(run_dir) -> dict:
     """config, record, decisions {(episode id, step): position (3,)}, episodes {id: Episode} of a VLM run."""
-    from ttsjax.evaluation.rescore import _episodes_by_id
+    from ttsjax.evaluation.rescore import episodes_by_id
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -106,7 +106,7 @@ def load_run(run_dir) -> dict:
                  for e, s, p in zip(table["episode_id"], table["step"], table["position"], strict=True)}
     ids = sorted({e for e, _ in decisions})
     try:
-        episodes = _episodes_by_id(ids, config.get("splits", []), config)
+        episodes = episodes_by_id(ids, config.get("splits", []), config)
     except (ValueError, KeyError, OSError) as e:
         raise RecordFitError(f"cannot read the run's episodes: {e}") from None
     missing = [i for i in ids if i not in episodes]
@@ -229,13 +229,13 @@ def features(rows: list, run: dict) -> dict:
 
 # ---- the first-pass mixture ----------------------------------------------------------------------------
 
-def _wrap(a):
+def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def _wn(e, sigma):
     """Wrapped normal density of angles e (rad) with scale sigma (three windings)."""
-    e = _wrap(e)
+    e = wrap_angle(e)
     return sum(np.exp(-0.5 * ((e + 2 * np.pi * k) / sigma) ** 2) for k in (-1, 0, 1)) / (sigma * math.sqrt(2 * np.pi))
 
 
@@ -253,7 +253,7 @@ def _pack(p: dict) -> np.ndarray:
                      math.log(p["recog_px_scale"]), lg(p["p_confuse"])])
 
 
-def _recognised(px, vf, px50, scale):
+def recognised(px, vf, px50, scale):
     size = special.expit((np.log(np.maximum(px, 1e-6)) - math.log(px50)) / scale)
     return np.where(vf > 0, size * vf, 0.0)
 
@@ -263,8 +263,8 @@ def case_likelihoods(f: dict, p: dict) -> dict:
     move) is a probability: following a take off / landing hint when it goes that way, else a move of no length
     (an obstacle ahead, the target reached) in any case but H, assumed equally likely in each."""
     vertical = f["h"] < VERTICAL
-    rho = _recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
-    q = p["p_confuse"] * np.clip(f["sim_d"], 0, 1) * _recognised(f["px_d"], f["vf_d"], p["recog_px50"],
+    rho = recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
+    q = p["p_confuse"] * np.clip(f["sim_d"], 0, 1) * recognised(f["px_d"], f["vf_d"], p["recog_px50"],
                                                                  p["recog_px_scale"]) * f["valid_d"]
     big_q = 1.0 - np.prod(1.0 - q, axis=1)
     share_d = q / np.maximum(q.sum(axis=1, keepdims=True), 1e-300)
@@ -396,8 +396,8 @@ def candidate_correlation(f: dict, resp: dict, rows_idx: list, groups: list) -> 
             for j in range(i + 1, len(g)):
                 ci, cj = case[g[i]], case[g[j]]
                 if ci == cj and ci in ref:
-                    a.append(_wrap(f["phi"][g[i]] - ref[ci][g[i]]))
-                    b.append(_wrap(f["phi"][g[j]] - ref[cj][g[j]]))
+                    a.append(wrap_angle(f["phi"][g[i]] - ref[ci][g[i]]))
+                    b.append(wrap_angle(f["phi"][g[j]] - ref[cj][g[j]]))
     a, b = np.asarray(a), np.asarray(b)
     r = float(np.sum(a * b) / math.sqrt(np.sum(a * a) * np.sum(b * b))) if len(a) > 2 else math.nan
     return {"pairs": len(a), "angle_correlation": r}
@@ -571,7 +571,7 @@ def _report(run, run_dir, point, draws, excluded, rows, f, propose_idx) -> dict:
         if not m.any():
             continue
         t = resp["T"][m]
-        err = _wrap(fp["phi"][m] - fp["theta_t"][m])
+        err = wrap_angle(fp["phi"][m] - fp["theta_t"][m])
         by_px.append({"px": [lo, hi if hi < 1e9 else None], "replies": int(m.sum()), "visible_share": float(
             fp["vf_t"][m].mean()), "aimed_at_target": float(t.mean()),
             "rms_error_aimed": float(math.sqrt(np.sum(t * err ** 2) / t.sum())) if t.sum() > 0.5 else None,

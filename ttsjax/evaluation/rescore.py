@@ -24,7 +24,7 @@ from ttsjax.world.episodes import SPLITS, load_split
 from ttsjax.world.scene import Geoms
 
 
-def _episodes_by_id(ids, splits, config: dict | None = None) -> dict:
+def episodes_by_id(ids, splits, config: dict | None = None) -> dict:
     """The run's episodes: from the episode files of your own its config.json records (checked against their
     recorded content hashes), else from the split files it names; ids not found there from the split their id
     names."""
@@ -80,7 +80,7 @@ def rescore(run_dir, *, weights=scoring.DEFAULT_WEIGHTS, alpha=10.0, roi=0.5, sa
     par = int(config.get("par", eval_cfg.get("p_max", 1)))
     resolution = int(eval_cfg.get("resolution", 16))
     first = first_decisions(run_dir)
-    eps = _episodes_by_id(first["episode_id"], config.get("splits", []), config)
+    eps = episodes_by_id(first["episode_id"], config.get("splits", []), config)
     missing = [i for i in first["episode_id"] if i not in eps]
     if missing:
         raise KeyError(f"episodes not found in the split files: {missing[:5]}")
