@@ -28,7 +28,8 @@ def _synthetic(rng, n, p):
          "sim_d": rng.choice([0.3, 1.0], (n, d)), "valid_d": rng.random((n, d)) < 0.7,
          "theta_t": rng.uniform(-np.pi, np.pi, n), "theta_d": rng.uniform(-np.pi, np.pi, (n, d)),
          "theta_b": rng.uniform(-np.pi, np.pi, n), "theta_h": rng.uniform(-np.pi, np.pi, n),
-         "hint": rng.choice(np.array(["none", "cruise", "left", "take off"], object), n), "h": np.full(n, 8.0)}
+         "hint": rng.choice(np.array(["none", "cruise", "left", "take off"], object), n), "h": np.full(n, 8.0),
+         "dz": np.zeros(n)}
     rho = record_fit.recognised(f["px_t"], f["vf_t"], p["recog_px50"], p["recog_px_scale"])
     q = p["p_confuse"] * f["sim_d"] * record_fit.recognised(f["px_d"], f["vf_d"], p["recog_px50"],
                                                              p["recog_px_scale"]) * f["valid_d"]
@@ -43,7 +44,7 @@ def _synthetic(rng, n, p):
             phi[i] = f["theta_t"][i] + p["bearing_noise"] * rng.normal()
         elif f["hint"][i] != "none" and rng.random() < p["p_follow_hint"]:
             if f["hint"][i] == "take off":
-                f["h"][i] = 0.0
+                f["h"][i], f["dz"][i] = 0.0, 6.0
             phi[i] = f["theta_h"][i] + p["sigma_hint"] * rng.normal()
         else:
             phi[i] = f["theta_b"][i] + p["blind_bearing_noise"] * rng.normal()
@@ -183,7 +184,9 @@ def test_recipe_recovers_hidden_knobs(tmp_path):
     knobs = json.loads((tmp_path / "run" / "record_fit" / "fitted_knobs.json").read_text())["surrogate"]
     assert math.isclose(knobs["down_bias"] * knobs["notice_factor"], report["estimates"]["drop"]["value"],
                         rel_tol=1e-6)
-    assert knobs["vlm_px"] == 64.0 and set(INFORMATIVE) <= set(knobs)
+    assert set(INFORMATIVE) <= set(knobs)
+    # the recognition curve's px50 is in pixels of the record's 64-px images: written with vlm_px 64, or neither
+    assert ("recog_px50" in knobs) == (knobs.get("vlm_px") == 64.0)
     # not identified here: a wide interval, and kept out of the knob file when its case is rare
     assert report["estimates"]["p_confuse"]["cases"] < 30 and "p_confuse" not in knobs
 

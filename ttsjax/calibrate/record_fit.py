@@ -517,7 +517,8 @@ def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, lo
     knobs = {ESTIMATES[k][0]: v for k, v in report["estimates"].items()
              if ESTIMATES[k][0] and v["value"] is not None and v["cases"] >= MIN_CASES}
     knobs = {k: _clip(k, v["value"]) for k, v in knobs.items()}
-    knobs["surrogate.vlm_px"] = float(run["record"].header.get("image_size", 256))
+    if "surrogate.recog_px50" in knobs:    # px50 is in pixels of the record's images; unwritten, keep the run's scale
+        knobs["surrogate.vlm_px"] = float(run["record"].header.get("image_size", 256))
     if notice:
         knobs["surrogate.notice_factor"] = proposers.SurrogateParams().notice_factor
     knob_lib.write_knob_file(out / "fitted_knobs.json", knobs,
