@@ -112,6 +112,8 @@ def test_bad_run_folders_are_one_line_errors(tmp_path, capsys):
     assert cli.main(["calibrate", "--from-record", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "has no VLM record" in err and "Traceback" not in err
+    assert cli.main(["calibrate", "--from-record", str(tmp_path), "--record", str(tmp_path / "x.jsonl.gz")]) == 2
+    assert "x.jsonl.gz does not exist" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]     # nothing written
 
 

@@ -72,8 +72,9 @@ class RecordFitError(SettingsError):
 
 # ---- reading -------------------------------------------------------------------------------------------
 
-def load_run(run_dir) -> dict:
-    """config, record, decisions {(episode id, step): position (3,)}, episodes {id: Episode} of a VLM run."""
+def load_run(run_dir, record=None) -> dict:
+    """config, record, decisions {(episode id, step): position (3,)}, episodes {id: Episode} of a VLM run.
+    `record`: the call record's path (default: the one the run's config names, else RUN_DIR/vlm_calls.jsonl.gz)."""
     from ttsjax.evaluation.rescore import episodes_by_id
 
     run_dir = Path(run_dir)
@@ -85,13 +86,16 @@ def load_run(run_dir) -> dict:
         config = json.loads((run_dir / "config.json").read_text())
     except ValueError as e:
         raise RecordFitError(f"{run_dir}/config.json is not JSON ({e})") from None
-    vlm = config.get("vlm") or {}
-    record_path = Path(vlm.get("record") or run_dir / RECORD_NAME)
-    if not record_path.is_absolute() and not record_path.exists():
-        record_path = run_dir / record_path.name
+    if record is not None:
+        record_path = Path(record)
+        if not record_path.exists():
+            raise RecordFitError(f"VLM record {record_path} does not exist")
+    else:
+        named = config.get("record") if isinstance(config.get("record"), str) else None
+        record_path = Path(named) if named and Path(named).exists() else run_dir / RECORD_NAME
     if not record_path.exists():
         raise RecordFitError(f"{run_dir} has no VLM record ({record_path.name}): fit from a run made with "
-                             "--vlm openai (it records every call)")
+                             "--vlm openai (it records every call), or name the record with --record PATH")
     try:
         record = store.read_record(record_path)
     except ValueError as e:
@@ -471,11 +475,11 @@ ESTIMATES = {
 }
 
 
-def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, log=None) -> dict:
+def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, log=None, record=None) -> dict:
     """Fit a run's record; writes `fitted_knobs.json`, `record_fit.json`, `record_fit.md` in `out_dir`
     (default: RUN_DIR/record_fit). Returns the report (the JSON's content)."""
     log = log or (lambda line: None)
-    run = load_run(run_dir)
+    run = load_run(run_dir, record)
     rows, excluded = call_rows(run)
     propose_idx = np.array([k for k, r in enumerate(rows) if r["phase"] == "propose"], int)
     refine_rows = [r for r in rows if r["phase"] == "refine" and r["plan"] is not None]

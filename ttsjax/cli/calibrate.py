@@ -49,6 +49,9 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--from-record", default=None, metavar="RUN_DIR",
                    help="instead of fitting to target metrics, estimate the knobs from the recorded calls of a "
                         "run made with --vlm openai (docs/record_fit.md); --out defaults to RUN_DIR/record_fit")
+    p.add_argument("--record", default=None, metavar="PATH",
+                   help="with --from-record: the run's call record, when `ttsjax run --record PATH` put it elsewhere "
+                        "(default RUN_DIR/vlm_calls.jsonl.gz)")
     p.add_argument("--bootstrap", type=positive_int, default=200,
                    help="with --from-record: bootstrap draws (over episodes) for the intervals")
     p.set_defaults(func=cmd_calibrate)
@@ -85,7 +88,8 @@ def cmd_from_record(args) -> int:
     from ttsjax.calibrate import record_fit
 
     log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    report = record_fit.fit_record(args.from_record, args.out, bootstrap=args.bootstrap, seed=args.seed, log=log)
+    report = record_fit.fit_record(args.from_record, args.out, bootstrap=args.bootstrap, seed=args.seed, log=log,
+                                   record=args.record)
     print((Path(report["out"]) / "record_fit.md").read_text().rstrip())
     used = sum(report["replies_used"][k] for k in ("first_pass", "refine"))
     print(f"\nfitted knobs: {Path(report['out']) / 'fitted_knobs.json'} ({used} replies used, "
