@@ -94,8 +94,10 @@ def main() -> int:
         res[n]["SR_in_server_ci"] = bool(ref["SR_ci"][0] <= res[n]["SR"] <= ref["SR_ci"][1])
         res[n]["OSR_in_server_ci"] = bool(ref["OSR_ci"][0] <= res[n]["OSR"] <= ref["OSR_ci"][1])
     fit = json.loads((out / "fit" / "record_fit.json").read_text())
-    recovered = {k: {"hidden": HIDDEN[k], "estimate": fit["estimates"][k]["value"], "ci": fit["estimates"][k]["ci"]}
-                 for k in HIDDEN if k in fit["estimates"]}
+    # recog_px50 is estimated in pixels of the record's images (64 px): the hidden value (at vlm_px 256) rescaled
+    scale = {"recog_px50": 64 / 256}
+    recovered = {k: {"hidden": HIDDEN[k] * scale.get(k, 1.0), "estimate": fit["estimates"][k]["value"],
+                     "ci": fit["estimates"][k]["ci"]} for k in HIDDEN if k in fit["estimates"]}
     summary = {"fit_episodes": len(fit_eps), "held_out_episodes": len(held), "max_decisions": args.max_decisions,
                "hidden": HIDDEN, "recovered": recovered, "held_out": res, "seconds": timing,
                "note": "timings on a shared 2-core machine under load from other jobs"}
