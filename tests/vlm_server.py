@@ -52,7 +52,8 @@ class ScriptedServer:
     `usage` = (prompt_tokens, completion_tokens per choice); `close_every` k > 0: the server closes the
     connection after every k-th request, silently (as a keep-alive timeout does) or, with `announce_close`, with a
     "Connection: close" header; `response(body, request_number)` -> a dict (sent as JSON) or bytes (sent as
-    they are) replaces a 200 reply's body (None: the usual one); `trickle` > 0: the whole HTTP response
+    they are) replaces a 200 reply's body (None: the usual one); `healthy` False makes the health check
+    (GET /v1/models, counted in `health_checks`) answer 503; `trickle` > 0: the whole HTTP response
     (status line, headers, body) is sent one byte every `trickle` seconds (a server that keeps a connection
     alive without ever finishing). `requests` holds the bodies received, `connections` counts accepted TCP
     connections, `cut_off` the replies whose client hung up before the last byte."""
@@ -64,6 +65,8 @@ class ScriptedServer:
         self.close_every, self.announce_close = close_every, announce_close
         self.response, self.trickle = response, trickle
         self.cut_off = 0
+        self.healthy = True       # False: GET /v1/models answers 503
+        self.health_checks = 0
         self.requests: list[dict] = []
         self.connections = 0
         self.open_sockets: list[socket.socket] = []
@@ -95,6 +98,16 @@ class ScriptedServer:
                     self.send_header("Connection", "close")
                 self.end_headers()
                 self.wfile.write(data)
+
+            def do_GET(self):   # the client's health check: GET /v1/models
+                with server.lock:
+                    server.health_checks += 1
+                if not self.path.endswith("/v1/models"):
+                    return self._send(404, {"error": {"message": "not found"}})
+                self._closing = False
+                if not server.healthy:
+                    return self._send(503, {"error": {"message": "scripted unhealthy"}})
+                self._send(200, {"object": "list", "data": [{"id": "scripted", "object": "model"}]})
 
             def do_POST(self):
                 body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))

@@ -8,7 +8,7 @@ import datetime
 import sys
 from pathlib import Path
 
-from ttsjax.cli.common import CliError, EpisodesArgument, add_option_arguments, setup_jax
+from ttsjax.cli.common import CliError, EpisodesArgument, add_option_arguments, parse_devices, setup_jax
 from ttsjax.cli.vlm_args import add_vlm_arguments
 from ttsjax.evaluation.options import OPTIONS
 
@@ -57,8 +57,18 @@ def format_table(metrics: dict, splits, label: str) -> str:
     return "\n".join([head, rule, f"| {label:<28} |" + "".join(cells)])
 
 
+def platform_line(platform: dict) -> str:
+    """What a run prints of where it runs: `platform cpu, 2 of 2 devices (cpu)`."""
+    return (f"platform {platform['platform']}, {platform['devices']} of {platform['available']} "
+            f"device{'s' if platform['available'] > 1 else ''} ({', '.join(platform['device_kinds'])})")
+
+
 def cmd_run(args) -> int:
-    setup_jax()
+    try:
+        devices = parse_devices(args.devices)
+    except argparse.ArgumentTypeError as e:
+        raise CliError(f"--devices: {e}") from None
+    platform = setup_jax(args.platform, devices)
     from ttsjax.evaluation import loop as EV
     from ttsjax.evaluation import runspec
     from ttsjax.evaluation.progress import Progress
@@ -66,9 +76,13 @@ def cmd_run(args) -> int:
 
     splits, eps = runspec.load_episodes(args)
     try:
-        config = runspec.eval_config(args, len(eps))
+        config = runspec.eval_config(args, len(eps), devices=platform["devices"])
+        EV.sharding_mesh(platform["devices"], config)           # a device count the config cannot use
     except (ValueError, KeyError) as e:
         raise CliError(str(e)) from None
+    if platform["platform"] != "cpu" and config.depth_backend != "jax":
+        raise CliError(f"--depth-backend {config.depth_backend} is MuJoCo's C ray caster, a host callback: on "
+                       f"{platform['platform']} use the JAX caster (--depth-backend jax, the default)")
     problems = runspec.value_problems(args)
     if problems:
         raise CliError(problems[0])
@@ -88,9 +102,9 @@ def cmd_run(args) -> int:
             host = host_proposer(args, run_dir=out, episodes=eps)
         except (ValueError, FileNotFoundError, KeyError) as e:
             raise CliError(str(e)) from None
-    ev = EV.Evaluator(config, host_proposer=host)
+    ev = EV.Evaluator(config, host_proposer=host, devices=platform["devices"])
     params = runspec.eval_params(ev, args)
-    run_config = runspec.run_config(args, splits, eps, config, ev, host, params, out)
+    run_config = {**runspec.run_config(args, splits, eps, config, ev, host, params, out), "platform": platform}
     if args.resume and (changed := runspec.resume_problems(out, run_config)):
         runspec.close_host(host, out)
         raise CliError(f"refusing to resume {out}: {'; '.join(changed)}")
@@ -98,6 +112,7 @@ def cmd_run(args) -> int:
         from ttsjax.policy.vlm.proposer import cost_line
 
         print(cost_line(len(eps), args.par, args.ser, args.max_decisions), file=sys.stderr)
+    print(platform_line(platform), file=sys.stderr)
     progress = Progress(len(eps), not args.quiet)
     from ttsjax.policy.vlm.store import ReplayMissing
 
@@ -122,6 +137,8 @@ def cmd_run(args) -> int:
     progress.close()
     label = f"{host.name if host is not None else args.proposer} (Par {args.par}, Ser {args.ser})"
     print(format_table(metrics, splits, label))
+    if host is not None and hasattr(host, "endpoint_lines"):
+        print("\n" + "\n".join(host.endpoint_lines()))
     print(f"\n{timing['episodes']} episodes in {timing['wall_s']:.1f} s "
           f"(first decision incl. compile {timing['first_decision_s']:.1f} s); results in {out}/")
     return 0

@@ -63,18 +63,20 @@ STATE_SKIPPED = ("uav", "dist_history", "key", "depth", "depth_ok")   # LoopStat
 #                                                                        needs them)
 
 
-def tail_sizes(batch_size: int, tail: str = "shrink") -> tuple[int, ...]:
+def tail_sizes(batch_size: int, tail: str = "shrink", multiple: int = 1) -> tuple[int, ...]:
     """The static batch sizes a run may use, largest first: (batch_size,) for tail "full"; for "shrink" also
     batch_size // 2, // 4, ... while at least TAIL_MIN (batch 256: 256, 128, 64, 32, 16; batch 24: 24 only).
     Halving (not quartering) measured better (benchmarks/sim_tail.py): 768 ts episodes at B = 256 with a step cost
     linear in B spends 1.13x the ideal device time with halving, 1.24x with quartering, 1.96x without a tail
-    (3,005 episodes: 1.03x, 1.06x, 1.24x); each size is one more compile, done in the background."""
+    (3,005 episodes: 1.03x, 1.06x, 1.24x); each size is one more compile, done in the background. `multiple`:
+    the smaller sizes it does not divide are left out (a slot axis split over that many devices)."""
     if tail not in TAIL_MODES:
         raise ValueError(f"unknown tail mode {tail!r}; valid: {TAIL_MODES}")
     sizes = [int(batch_size)]
     while tail == "shrink" and sizes[-1] // TAIL_FACTOR >= TAIL_MIN:
         sizes.append(sizes[-1] // TAIL_FACTOR)
-    return tuple(sizes)
+    # a slot axis split over `multiple` devices (Evaluator(devices=...)) takes only sizes it divides
+    return tuple(s for s in sizes if s == sizes[0] or s % multiple == 0)
 
 
 def refill_bucket(n: int, cap: int) -> int:
@@ -201,7 +203,7 @@ class Finished:
 def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: Sequence[Episode], items,
                 seed: int, pads, *, tail: str = "full", flush_every: int | None = None,
                 on_decision: Callable[[int, int, int], None] | None = None, stats: dict | None = None,
-                prewarm: bool = False, overlap: bool = True):
+                prewarm: bool = False, overlap: bool = True, multiple: int = 1):
     """Fly `items` (episode position, configuration, stream index) through `env.config.batch_size` slots
     (the module docstring gives the order of work per decision). `step(eps, state, slot_config (b,),
     slot_items (b,) item index or -1)` runs one decision of the batch and returns (state, StepLog) without
@@ -215,10 +217,11 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     without side effects (a JAX-native proposer's), as the call is executed.
     overlap: dispatch decision t + 1 before decision t's bookkeeping and results (an asynchronous JAX step);
     False for a step that blocks until its decision is made (a host proposer's, e.g. a VLM server): the
-    episodes that ended at t are handed over, and so committed, before the next decision's calls."""
+    episodes that ended at t are handed over, and so committed, before the next decision's calls.
+    multiple: every batch size a multiple of it (the devices the slot axis is split over; `tail_sizes`)."""
     b_full = env.config.batch_size
     flush_every = flush_every or b_full
-    sizes = tail_sizes(b_full, tail)
+    sizes = tail_sizes(b_full, tail, multiple)
     stats = {} if stats is None else stats
     clock = dict.fromkeys(("wait", "refill", "tail", "dispatch", "rows", "consumer", "staging"), 0.0)
     stats.update(seconds=clock, decisions=0, batch_sizes={})

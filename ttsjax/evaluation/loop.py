@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
+from jax.sharding import Mesh, PartitionSpec
 
 from ttsjax.evaluation import aot, batching
 from ttsjax.evaluation import metrics as M
@@ -82,11 +83,36 @@ from ttsjax.sim.quadrotor import ControllerGains, QuadParams
 from ttsjax.world.episodes import Episode
 
 
+def sharding_mesh(devices: int, config: EvalConfig) -> Mesh | None:
+    """The one-axis mesh ("d") the slot axis is split over, or None for one device; ValueError for a device
+    count the config cannot use (see `Evaluator`)."""
+    devices = int(devices)
+    if devices == 1:
+        return None
+    present = jax.local_device_count()
+    if not 1 <= devices <= present:
+        raise ValueError(f"devices={devices}: {present} local device{'s' if present > 1 else ''} present")
+    if config.batch_size % devices:
+        raise ValueError(f"batch_size {config.batch_size} is not a multiple of {devices} devices")
+    if config.depth_backend != "jax":
+        raise ValueError(f"the {config.depth_backend} depth backend runs on the host, over the whole batch: "
+                         "use the JAX caster (--depth-backend jax) with more than one device")
+    return Mesh(np.array(jax.local_devices()[:devices]), ("d",))
+
+
 class Evaluator:
     """Builds the jitted decision step for a static config and runs batches of episodes through it."""
 
-    def __init__(self, config: EvalConfig = EvalConfig(), quad: QuadParams = QuadParams(), host_proposer=None):
+    def __init__(self, config: EvalConfig = EvalConfig(), quad: QuadParams = QuadParams(), host_proposer=None,
+                 devices: int = 1):
+        """devices: how many local devices share the slot axis (the first `devices` of `jax.local_devices()`;
+        on a CPU, host devices from `jax_num_cpu_devices` / XLA_FLAGS=--xla_force_host_platform_device_count).
+        With more than one, each decision's step runs as a `shard_map` over a one-axis mesh, device d taking
+        slots d * B / devices onwards; batch_size (and every tail size) must be a multiple of it, and the depth
+        backend the JAX caster (the MuJoCo C backend is a host callback over the whole batch). Outcomes do not
+        depend on it; floats move by XLA's per-shape rounding, as for a batch size change."""
         self.config = config
+        self.mesh = sharding_mesh(devices, config)
         self.quad = quad
         self.proposer = host_proposer or registry.make_proposer(config.proposer, **(
             {"safety_notice": config.safety_notice, "perception": config.perception}
@@ -97,10 +123,20 @@ class Evaluator:
         # Jitted once per evaluator: observe / act for a host proposer's step, step for a JAX-native one.
         self.observe = jax.jit(self.env.observe)
         self.act = jax.jit(self.env.act)
-        self.step = aot.StoredStep(jax.jit(self.step_batch), *self._stored_step_place())
+        if self.mesh is None:
+            self.step = aot.StoredStep(jax.jit(self.step_batch), *self._stored_step_place())
+        else:   # slots (eps, state, slot_config, the log) split over the mesh; parameters replicated
+            d, r = PartitionSpec("d"), PartitionSpec()
+            self.step = jax.jit(jax.shard_map(self.step_batch, mesh=self.mesh, in_specs=(d, d, r, d), out_specs=d,
+                                              check_vma=False))
         self._select = pipeline.make_select(self.pipe)
         self._programs = batching.Programs(self.env)    # the loop's jitted refill / init / tail gather
         self.stats: dict = {}                            # host time by stage of the last run_many (batching)
+
+    @property
+    def devices(self) -> int:
+        """How many devices share the slot axis."""
+        return 1 if self.mesh is None else self.mesh.size
 
     def _stored_step_place(self):
         """(folder, salt) of the stored step (`ttsjax.evaluation.aot`), opt-in with TTSJAX_STORED_STEP=1:
@@ -211,7 +247,7 @@ class Evaluator:
         for chunk in batching.batch_slots(self.env, self._programs, step, episodes, items, seed, pads,
                                           tail=self.config.tail, flush_every=flush_every, on_decision=on_decision,
                                           stats=self.stats, prewarm=self.proposer.jax_native,
-                                          overlap=self.proposer.jax_native):
+                                          overlap=self.proposer.jax_native, multiple=self.devices):
             tic = time.perf_counter()
             for c in sorted({items[f.item][1] for f in chunk}):
                 mine = [f for f in chunk if items[f.item][1] == c]

@@ -27,7 +27,8 @@ class Option:
     """One option. kind: one of KINDS; nullable: None is its default (the option may be left unset);
     low / high: the valid interval (None: unbounded), low_open / high_open: whether that end is excluded;
     cli: whether `ttsjax run` has the flag (p_max, s_max are grid keys only); group: "vlm" for the
-    real-VLM options (their own help section)."""
+    real-VLM options (their own help section); repeat: the flag may be given several times (a list on the
+    command line, None when not given; a grid gives one value)."""
 
     name: str
     kind: str
@@ -42,6 +43,7 @@ class Option:
     high_open: bool = False
     cli: bool = True
     group: str | None = None
+    repeat: bool = False
 
     @property
     def flag(self) -> str:
@@ -165,11 +167,19 @@ class RunOptions:
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")
     overwrite: bool = opt("bool", False, "sweep", "replace an existing run in --out")
     quiet: bool = opt("bool", False, "sweep", "no progress bar")
+    platform: str = opt("str", "auto", "sweep", "where JAX runs: auto (the accelerator when JAX finds one, "
+                        "else the CPU), cpu or gpu", choices=("auto", "cpu", "gpu"))
+    devices: str = opt("str", "all", "sweep", "devices the slots are split over: all (every device of the "
+                       "platform; on a CPU the host devices XLA has, 1 unless XLA_FLAGS sets "
+                       "--xla_force_host_platform_device_count) or N (on a CPU: N host devices, at most one per "
+                       "core); the batch is padded to a multiple of N")
     # real VLM (docs/vlm.md)
     vlm: str | None = opt("str", None, "host", "answer with a real VLM: an OpenAI-compatible server, or a replay "
                           "of a record", choices=("openai", "replay"), group="vlm")
-    base_url: str = opt("str", "http://127.0.0.1:8000/v1", "host", "server URL, e.g. http://host:8000/v1",
-                        group="vlm")
+    base_url: str = opt("str", "http://127.0.0.1:8000/v1", "host", "server URL, e.g. http://host:8000/v1; "
+                        "repeat it for several servers of the same model (each request goes to the one with "
+                        "the fewest in flight; one that fails is taken out, docs/vlm.md)", group="vlm",
+                        repeat=True)
     model: str | None = opt("str", None, "host", "model name as the server knows it", group="vlm")
     api_key_env: str = opt("str", "OPENAI_API_KEY", "host", "environment variable holding the API key", group="vlm")
     max_concurrency: int = opt("posint", 8, "host", "HTTP requests in flight at most", group="vlm")

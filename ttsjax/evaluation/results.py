@@ -53,7 +53,8 @@ from ttsjax.world.files import TMP_PATTERN, atomic_write
 
 XYZ = pa.list_(pa.float64(), 3)
 # "world_paths": where the episode and map files were (their contents, "world", are compared)
-DEFAULT_IGNORED_CONFIG_KEYS = frozenset({"resume", "overwrite", "out_dir", "notes", "world_paths"})
+# "platform": where a run ran (platform, device count); its outcomes do not depend on it, so a run resumes on others
+DEFAULT_IGNORED_CONFIG_KEYS = frozenset({"resume", "overwrite", "out_dir", "notes", "world_paths", "platform"})
 SCORE_TERMS = ("total", "safety", "alignment", "progress")
 
 

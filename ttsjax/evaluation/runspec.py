@@ -59,9 +59,10 @@ def load_episodes(args) -> tuple[list[str], list]:
     return splits, eps
 
 
-def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None = None):
+def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None = None, devices: int = 1):
     """The static `EvalConfig` of the options (p_max / s_max default to par / ser); its validators raise
-    ValueError (or KeyError) naming the bad value."""
+    ValueError (or KeyError) naming the bad value. The batch is at most the items, padded up to a multiple of
+    `devices` (the slot axis is split over them; a padding slot holds no episode)."""
     from ttsjax.evaluation import loop as EV
     from ttsjax.evaluation import protocol
 
@@ -71,7 +72,8 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
         goal_mode=args.goal_mode, safety_notice=not args.no_safety_notice,
         depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
         decision_time=args.decision_time, max_decisions=args.max_decisions,
-        batch_size=min(args.batch_size, max(n_items, 1)), tail=getattr(args, "tail", "full"), **rules)
+        batch_size=-(-min(args.batch_size, max(n_items, 1)) // devices) * devices,
+        tail=getattr(args, "tail", "full"), **rules)
 
 
 # The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`).
@@ -144,6 +146,14 @@ def value_problems(args, cli_names: bool = True) -> list[str]:
     out = [p for key, o in OPTIONS.items() if (p := o.problem(getattr(args, key, None), name(key)))]
     out += detector_knobs(args)[1]
     out += knob_file(args)[1]
+    if getattr(args, "vlm", None) == "openai":
+        from ttsjax.policy.vlm import endpoints, factory
+
+        try:
+            if (dup := endpoints.duplicate_url(factory.base_urls(args))) is not None:
+                out.append(f"{name('base_url')} {dup} is given twice (the same server)")
+        except ValueError as e:
+            out.append(f"{name('base_url')}: {e}")
     if getattr(args, "vlm", None) is not None and args.safety == "geometric":
         # the geometric term scores against obstacle geometry, which never reaches a host proposer's step
         out.append(f"{name('vlm')} cannot be combined with {name('safety')} geometric (a real VLM's candidates "

@@ -11,12 +11,16 @@ Retries: 429, 5xx, timeouts and connection errors are retried `max_retries` time
 is a total deadline per attempt: connect, sending, the status line, the headers and the whole body must be
 done within it. A watchdog shuts the socket down at the deadline, so a server that trickles its reply a byte
 at a time (each read well inside any per-read timeout) is cut there and the attempt is a timeout.
-Connections: each thread keeps one keep-alive HTTP/1.1 connection to the server (a client talks to one host),
-so a run's thousands of requests do not each pay a TCP (and TLS) handshake; a connection the server closed
-while idle is reopened transparently (see `_exchange`).
-Failure policy: a request still failing after its retries with a connection error or a 5xx, or a 401/403/404
-(misconfiguration), raises `ttsjax.policy.proposers.ProposerUnavailable` (the server is gone: the evaluator stops
-cleanly and `--resume` continues). Other failures (timeouts, 429 after retries, other 4xx) are returned as a
+Servers: `base_url` is one URL or several (servers of the same model); each HTTP request goes to the one
+with the fewest requests in flight, and one that keeps failing is taken out and its requests sent to the others
+(`ttsjax.policy.vlm.endpoints`); what follows holds per request, on whichever server it went to.
+Connections: each thread keeps one keep-alive HTTP/1.1 connection per server, so a run's thousands of requests
+do not each pay a TCP (and TLS) handshake; a connection the server closed while idle is reopened
+transparently (see `_exchange`).
+Failure policy: a request still failing after its retries with a connection error or a 5xx (on the last
+server up), or a 401/403/404 (misconfiguration), raises `ttsjax.policy.proposers.ProposerUnavailable` (every
+server is gone: the evaluator stops cleanly and `--resume` continues).
+Other failures (timeouts, 429 after retries, other 4xx) are returned as a
 `Completion` with `error` set, counted by the caller and replaced by a fallback, unless `max_consecutive_failures`
 requests in a row failed, which also raises `ProposerUnavailable`.
 Responses and tokens: the body, its texts and its `usage` are read by `parse.read_body`,
@@ -39,9 +43,9 @@ import os
 import socket
 import threading
 import time
-import urllib.parse
 
 from ttsjax.policy.proposers import ProposerUnavailable
+from ttsjax.policy.vlm import endpoints as EP
 from ttsjax.policy.vlm import parse
 
 WAYPOINT_SCHEMA = {
@@ -73,7 +77,7 @@ class Call:
 class Completion:
     """Replies of one logical call: `texts` (n, "" where missing), `tokens` (n,) per candidate, `prompt_tokens`
     / `completion_tokens` totals as reported, `error` (None, or why the call failed after its retries),
-    `responses` the raw JSON responses (kept by the recorder)."""
+    `responses` the raw JSON responses (kept by the recorder), `endpoints` the server URL that gave each."""
 
     texts: list
     tokens: list
@@ -83,6 +87,7 @@ class Completion:
     usage_missing: bool = False
     usage_malformed: bool = False
     responses: list = dataclasses.field(default_factory=list)
+    endpoints: list = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -98,6 +103,10 @@ class _HTTPError(Exception):
         self.status, self.body, self.retry_after = status, body, retry_after
 
 
+ENDPOINT_KEY = "_ttsjax_endpoint"   # set on a parsed response by `_post`, moved into `Completion.endpoints`
+REROUTED = "_ttsjax_rerouted"       # set on a request's error when its server was taken out by it
+
+
 def split_tokens(total: int, n: int) -> list:
     """`total` split into n integers summing to it (remainder to the first ones)."""
     q, r = divmod(int(total), max(n, 1))
@@ -107,19 +116,17 @@ def split_tokens(total: int, n: int) -> list:
 class ChatClient:
     """OpenAI-compatible `/v1/chat/completions` client (see the module docstring for the policies)."""
 
-    def __init__(self, base_url: str, model: str, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
+    def __init__(self, base_url, model: str, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
                  max_retries: int = 4, backoff: float = 0.5, backoff_max: float = 8.0, max_concurrency: int = 8,
                  temperature: float = 0.7, max_tokens: int = 256, use_n: bool | None = None,
-                 structured: bool | None = None, max_consecutive_failures: int = 16, extra_body: dict | None = None):
-        url = urllib.parse.urlsplit(base_url.rstrip("/"))
-        if url.scheme not in ("http", "https") or not url.hostname:
-            raise ValueError(f"base_url must be http(s)://host[:port][/v1], got {base_url!r}")
-        path = url.path or ""
-        if not path.endswith("/v1"):
-            path = path + "/v1"
-        self.scheme, self.host, self.port = url.scheme, url.hostname, url.port
-        self.path = path + "/chat/completions"
-        self.base_url, self.model = base_url, model
+                 structured: bool | None = None, max_consecutive_failures: int = 16, extra_body: dict | None = None,
+                 down_after: int = 3, probe_interval: float = 5.0):
+        """base_url: one server URL or a list of them (the same model on each; `endpoints.EndpointPool`, with
+        `down_after` and `probe_interval`)."""
+        self.pool = EP.EndpointPool(base_url, down_after=down_after, probe_interval=probe_interval,
+                                    check_timeout=min(2.0, timeout))
+        self.base_urls = [e.url for e in self.pool.endpoints]
+        self.base_url, self.model = self.base_urls[0], model
         self.api_key = os.environ.get(api_key_env, "") if api_key_env else ""
         self.timeout, self.max_retries, self.backoff, self.backoff_max = timeout, max_retries, backoff, backoff_max
         self.max_concurrency = max(int(max_concurrency), 1)
@@ -133,7 +140,6 @@ class ChatClient:
         self._http = threading.BoundedSemaphore(self.max_concurrency)
         self._calls_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-call")
         self._sub_pool = concurrent.futures.ThreadPoolExecutor(self.max_concurrency, "vlm-req")
-        self._local = threading.local()  # .conn: the thread's keep-alive connection (the host is the client's)
         self._conns: set = set()  # every open connection, so close() can close them
         self.stats = {"http_requests": 0, "retries": 0, "failed_requests": 0}
 
@@ -142,22 +148,22 @@ class ChatClient:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens, **self.extra_body}
 
     # ---- one HTTP request ------------------------------------------------------------------------------
-    def _connection(self) -> tuple[http.client.HTTPConnection, bool]:
-        """This thread's keep-alive connection to the server, and whether it has served a request before."""
-        conn = getattr(self._local, "conn", None)
+    def _connection(self, ep) -> tuple[http.client.HTTPConnection, bool]:
+        """This thread's keep-alive connection to server `ep`, and whether it has served a request before."""
+        conn = getattr(ep.local, "conn", None)
         if conn is not None:
             return conn, True
-        conn_cls = http.client.HTTPSConnection if self.scheme == "https" else http.client.HTTPConnection
-        conn = conn_cls(self.host, self.port, timeout=self.timeout)
-        self._local.conn = conn
+        conn_cls = http.client.HTTPSConnection if ep.scheme == "https" else http.client.HTTPConnection
+        conn = conn_cls(ep.host, ep.port, timeout=self.timeout)
+        ep.local.conn = conn
         with self._lock:
             self._conns.add(conn)
         return conn, False
 
-    def _drop_connection(self) -> None:
-        conn = getattr(self._local, "conn", None)
+    def _drop_connection(self, ep) -> None:
+        conn = getattr(ep.local, "conn", None)
         if conn is not None:
-            self._local.conn = None
+            ep.local.conn = None
             with self._lock:
                 self._conns.discard(conn)
             conn.close()
@@ -173,7 +179,7 @@ class ChatClient:
             except OSError:  # already closed
                 pass
 
-    def _exchange(self, data: bytes, headers: dict) -> tuple[int, bytes, str | None]:
+    def _exchange(self, ep, data: bytes, headers: dict) -> tuple[int, bytes, str | None]:
         """(status, body bytes, Retry-After header) of one POST over this thread's connection, all within
         `timeout` seconds (else TimeoutError).
 
@@ -183,7 +189,7 @@ class ChatClient:
         drops the connection (its state is unknown) and propagates to the retry policy of `_post_retrying`."""
         deadline = time.monotonic() + self.timeout
         while True:
-            conn, reused = self._connection()
+            conn, reused = self._connection(ep)
             left = deadline - time.monotonic()
             fired = threading.Event()
             watchdog = threading.Timer(max(left, 0.0), self._cut, (conn, fired))
@@ -193,12 +199,12 @@ class ChatClient:
                 conn.sock.settimeout(conn.timeout)
             watchdog.start()
             try:
-                conn.request("POST", self.path, body=data, headers=headers)
+                conn.request("POST", ep.root + "/chat/completions", body=data, headers=headers)
                 resp = conn.getresponse()
                 body = resp.read()
             except BaseException as e:
                 watchdog.cancel()
-                self._drop_connection()
+                self._drop_connection(ep)
                 if isinstance(e, Exception) and (fired.is_set() or isinstance(e, (TimeoutError, socket.timeout))):
                     raise TimeoutError(f"no complete reply within the {self.timeout:g} s deadline") from None
                 if reused and isinstance(e, (http.client.RemoteDisconnected, ConnectionResetError,
@@ -207,7 +213,7 @@ class ChatClient:
                 raise
             watchdog.cancel()
             if resp.will_close or fired.is_set():  # the server ends it after this reply / the watchdog cut it
-                self._drop_connection()
+                self._drop_connection(ep)
             return resp.status, body, resp.getheader("Retry-After")
 
     def _post(self, body: dict) -> dict:
@@ -218,17 +224,36 @@ class ChatClient:
         with self._http:
             with self._lock:
                 self.stats["http_requests"] += 1
-            status, body, ra = self._exchange(data, headers)
+            ep = self.pool.acquire()
+            try:
+                status, body, ra = self._exchange(ep, data, headers)
+            except BaseException as e:
+                timeout = isinstance(e, (TimeoutError, socket.timeout))
+                outcome = EP.TIMEOUT if timeout else EP.UNREACHABLE if isinstance(e, Exception) else EP.OK
+                if self.pool.release(ep, outcome, type(e).__name__) and isinstance(e, Exception):
+                    setattr(e, REROUTED, True)
+                raise
+            if status >= 500:
+                rerouted = self.pool.release(ep, EP.SERVER_ERROR, f"HTTP {status}")
+            elif status != 200:
+                rerouted = self.pool.release(ep, EP.OK)
             if status != 200:
                 try:
                     ra = float(ra) if ra is not None else None
                 except ValueError:
                     ra = None
-                raise _HTTPError(status, body.decode("utf-8", "replace"), ra)
+                err = _HTTPError(status, body.decode("utf-8", "replace"), ra)
+                setattr(err, REROUTED, rerouted)
+                raise err
         try:
-            return parse.read_body(body)
+            out = parse.read_body(body)
         except parse.MalformedResponse as e:
+            self.pool.release(ep, EP.OK)
             raise _HTTPError(200, str(e)) from None
+        usage = parse.parse_usage(out.get("usage"))
+        self.pool.release(ep, EP.OK, usage=(usage.prompt, usage.completion))
+        out[ENDPOINT_KEY] = ep.url
+        return out
 
     def _post_retrying(self, body: dict) -> dict:
         """POST with retries; raises _HTTPError (final status) or OSError/TimeoutError (final transport error)."""
@@ -241,6 +266,10 @@ class ChatClient:
                 err, wait_hint = e, e.retry_after
             except (TimeoutError, socket.timeout, ConnectionError, OSError, http.client.HTTPException) as e:
                 retry, err, wait_hint = True, e, None
+            if retry and getattr(err, REROUTED, False):   # its server was taken out: another one, at once
+                with self._lock:
+                    self.stats["rerouted"] = self.stats.get("rerouted", 0) + 1
+                continue
             if not retry or attempt >= self.max_retries:
                 raise err
             wait = min(self.backoff * 2 ** attempt, self.backoff_max)
@@ -308,17 +337,23 @@ class ChatClient:
             responses = self._one(call)
         except _HTTPError as e:
             if e.status >= 500 or e.status in (401, 403, 404):
-                raise ProposerUnavailable(f"VLM server {self.base_url} ({self.model}): {e} "
+                raise ProposerUnavailable(f"VLM server {self._servers()} ({self.model}): {e} "
                                           f"(after {self.max_retries} retries)") from e
             return self._failed(n, f"http_{e.status}: {e.body[:200]}")
         except (TimeoutError, socket.timeout) as e:
             return self._failed(n, f"timeout: {e}")
         except (ConnectionError, OSError, http.client.HTTPException) as e:
-            raise ProposerUnavailable(f"VLM server {self.base_url} unreachable after {self.max_retries} retries: "
-                                      f"{type(e).__name__}: {e}") from e
+            raise ProposerUnavailable(f"VLM server {self._servers()} unreachable after {self.max_retries} "
+                                      f"retries: {type(e).__name__}: {e}") from e
         with self._lock:
             self._consecutive_failures = 0
         return completion_of(responses, n)
+
+    def _servers(self) -> str:
+        """The server(s) an error names: the URL, or with several every one's state (all of them are down)."""
+        if len(self.pool) == 1:
+            return self.base_url
+        return f"every one of {len(self.pool)} is down: {self.pool.describe()}; last"
 
     def _failed(self, n: int, why: str) -> Completion:
         with self._lock:
@@ -326,7 +361,7 @@ class ChatClient:
             self._consecutive_failures += 1
             k = self._consecutive_failures
         if k >= self.max_consecutive_failures:
-            raise ProposerUnavailable(f"VLM server {self.base_url}: {k} consecutive requests failed; last: {why}")
+            raise ProposerUnavailable(f"VLM server {self._servers()}: {k} consecutive requests failed; last: {why}")
         return Completion(texts=[""] * n, tokens=[0] * n, error=why)
 
     def complete_many(self, calls: list) -> list:
@@ -348,6 +383,7 @@ def completion_of(responses: list, n: int) -> Completion:
     """The Completion of a call's raw responses (JSON objects with a `choices` list) for n candidates: texts
     and tokens as in the module docstring, usage validated by `parse.parse_usage`."""
     texts, tokens, spare, p_tot, c_tot, statuses = [], [], 0, 0, 0, set()
+    endpoints = [out.pop(ENDPOINT_KEY, None) for out in responses]
     for out in responses:
         usage = parse.parse_usage(out.get("usage"))
         statuses.add(usage.status)
@@ -363,7 +399,7 @@ def completion_of(responses: list, n: int) -> Completion:
     tokens = [t + s for t, s in zip(tokens, split_tokens(spare, n), strict=True)]
     return Completion(texts=texts, tokens=tokens, prompt_tokens=p_tot, completion_tokens=c_tot,
                       usage_missing="missing" in statuses, usage_malformed="malformed" in statuses,
-                      responses=responses)
+                      responses=responses, endpoints=endpoints if any(endpoints) else [])
 
 
 class _UseSeeds(Exception):

@@ -6,6 +6,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+DEFAULT_BASE_URL = "http://127.0.0.1:8000/v1"   # RunOptions.base_url's default (one place each layer reads)
+
+
+def base_urls(options) -> list[str]:
+    """The server URLs of `options.base_url`: a list (`--base-url` given N times), one string (a grid's value,
+    a `RunOptions`), or None (not given: the default)."""
+    urls = getattr(options, "base_url", None)
+    if urls is None:
+        return [DEFAULT_BASE_URL]
+    return [urls] if isinstance(urls, str) else [str(u) for u in urls]
+
 
 def host_proposer(options, run_dir=None, episodes=None):
     """The `HostProposer` that `options` (anything with the `RunOptions` attributes: an argparse namespace,
@@ -29,7 +40,7 @@ def host_proposer(options, run_dir=None, episodes=None):
     if record is None and run_dir is not None:
         # the run's own record: --overwrite replaces the run, so its record too (an explicit --record is kept)
         record, fresh = Path(run_dir) / "vlm_calls.jsonl.gz", bool(getattr(options, "overwrite", False))
-    return OpenAIProposer(options.base_url, options.model, api_key_env=options.api_key_env,
+    return OpenAIProposer(base_urls(options), options.model, api_key_env=options.api_key_env,
                           max_concurrency=options.max_concurrency, timeout=options.timeout,
                           max_retries=options.max_retries, temperature=options.temperature,
                           max_tokens=options.max_tokens, record=record,

@@ -216,7 +216,7 @@ class OpenAIProposer(_VLMProposer):
     `max_tokens`, `use_n`, `structured`) go to `ChatClient`; the rest to the shared base (`image_source`,
     `image_size`, `safety_notice`, `history`, `seed`, `cap`, `episodes`)."""
 
-    def __init__(self, base_url: str, model: str, *, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
+    def __init__(self, base_url, model: str, *, api_key_env: str = "OPENAI_API_KEY", timeout: float = 60.0,
                  max_retries: int = 4, backoff: float = 0.5, backoff_max: float = 8.0, max_concurrency: int = 8,
                  temperature: float = 0.7, max_tokens: int = 256, use_n: bool | None = None,
                  structured: bool | None = None, max_consecutive_failures: int = 16, record=None,
@@ -228,7 +228,8 @@ class OpenAIProposer(_VLMProposer):
                                  max_consecutive_failures=max_consecutive_failures)
         kwargs.setdefault("name", "vlm:" + model)
         super().__init__(model, self.client.params(), **kwargs)
-        self.writer = store.RecordWriter(record, {**self.settings(), "base_url": base_url},
+        urls = self.client.base_urls
+        self.writer = store.RecordWriter(record, {**self.settings(), "base_url": urls[0], "base_urls": urls},
                                          fresh=fresh_record) if record else None
 
     def record_path(self):
@@ -244,7 +245,17 @@ class OpenAIProposer(_VLMProposer):
 
     def stats(self) -> dict:
         return {**super().stats(), "client": dict(self.client.stats), "use_n": self.client.use_n,
-                "structured": self.client.structured}
+                "structured": self.client.structured, "endpoints": self.client.pool.stats()}
+
+    def endpoint_lines(self) -> list[str]:
+        """This session's requests and tokens per server, one line each (what `ttsjax run` prints)."""
+        lines = []
+        for url, c in self.client.pool.stats().items():
+            moves = "".join(f", {what} {c[key]}x" for key, what in (("taken_out", "taken out"),
+                                                                     ("put_back", "put back")) if c[key])
+            lines.append(f"VLM server {url}: {c['http_requests']} requests ({c['failed_requests']} failed), "
+                         f"{c['prompt_tokens'] + c['completion_tokens']:,} tokens{moves}")
+        return lines
 
     def close(self) -> None:
         super().close()

@@ -17,6 +17,9 @@ a kill in the middle of a batch can cause.
   usage      {status: responses} for every `parse.USAGE_STATUSES`;
   tokens     {"prompt", "completion" (validated usage totals), "total" (sum of the per-candidate tokens the
              evaluator was given; equal to prompt + completion)};
+  endpoints  {server URL: {"responses", "tokens": {"prompt", "completion", "total"}}}: who answered the counted
+             responses (a record from before several servers: its header's base_url); they add up to
+             `responses` and to `tokens` prompt and completion;
   episodes   how many episodes the calls belong to;  dropped  what the record reader skipped (a damaged tail).
 """
 
@@ -42,6 +45,8 @@ def summarize(record: store.Record, episode_ids=None) -> dict:
     phases = {p: dict.fromkeys(parse.REASONS, 0) for p in PHASES}
     usage = dict.fromkeys(parse.USAGE_STATUSES, 0)
     responses = replies = prompt = completion = total = 0
+    servers: dict = {}
+    default_url = str((record.header or {}).get("base_url", "unknown"))
     for rec in latest.values():
         reply, n = rec["reply"], int(rec.get("request", {}).get("n", 1))
         phase = phases.setdefault(str(rec["meta"].get("phase")), dict.fromkeys(parse.REASONS, 0))
@@ -52,15 +57,22 @@ def summarize(record: store.Record, episode_ids=None) -> dict:
             reasons[why] += 1
             phase[why] += 1
         replies += n
-        for resp in reply.get("responses") or []:
+        who = list(reply.get("endpoints") or [])
+        for i, resp in enumerate(reply.get("responses") or []):
             u = parse.parse_usage(resp.get("usage") if isinstance(resp, dict) else None)
             usage[u.status] += 1
             prompt, completion = prompt + u.prompt, completion + u.completion
+            server = servers.setdefault(str(who[i] if i < len(who) and who[i] else default_url),
+                                        {"responses": 0, "tokens": {"prompt": 0, "completion": 0, "total": 0}})
+            server["responses"] += 1
+            server["tokens"]["prompt"] += u.prompt
+            server["tokens"]["completion"] += u.completion
+            server["tokens"]["total"] += u.prompt + u.completion
         responses += len(reply.get("responses") or [])
         total += sum(t for t in reply.get("tokens") or [] if isinstance(t, int))
     return {"calls": len(latest), "responses": responses, "replies": replies,
             "fallbacks": replies - reasons["ok"], "reasons": reasons, "phases": phases, "usage": usage,
-            "tokens": {"prompt": prompt, "completion": completion, "total": total},
+            "tokens": {"prompt": prompt, "completion": completion, "total": total}, "endpoints": servers,
             "episodes": len({k[0] for k in latest}), "dropped": list(record.dropped)}
 
 
