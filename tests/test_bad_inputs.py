@@ -80,6 +80,14 @@ RUN = [
     (["--max-tokens", "0"], "run: argument --max-tokens: expected a positive integer, got 0"),
     (["--image-size", "0"], "run: argument --image-size: expected a positive integer, got 0"),
     (["--vlm", "openai", "--model", "m", "--safety", "geometric"], "--vlm cannot be combined with --safety"),
+    (["--vlm", "openai", "--model", "m", "--base-url", "http://127.0.0.1:9/v1", "--base-url", "http://127.0.0.1:9"],
+     "--base-url http://127.0.0.1:9 is given twice (the same server)"),
+    (["--vlm", "openai", "--model", "m", "--base-url", "ftp://x"], "--base-url: base_url must be http(s)://"),
+    (["--devices", "999"], "--devices 999: "),        # more than the cores (or, in-process, the devices) present
+    (["--devices", "0"], "--devices: expected a positive integer or 'all', got '0'"),
+    (["--devices", "two"], "--devices: expected a positive integer or 'all', got 'two'"),
+    (["--platform", "gpu"], "--platform gpu"),          # the tests' JAX is on the CPU (no GPU either way)
+    (["--platform", "tpu"], "run: argument --platform: invalid choice: 'tpu'"),
 ]
 
 
