@@ -29,10 +29,20 @@ def test_the_run_parser_and_the_grid_schema_come_from_one_source():
     flags = {k for k, o in OPTIONS.items() if o.cli}
     assert set(parsed) == flags
     assert set(grid) == {k for k in OPTIONS if OPTIONS[k].role != "sweep"}
-    assert set(parsed) - set(grid) == set(S.SWEEP_LEVEL) == {"out", "resume", "overwrite", "quiet"}
+    assert set(parsed) - set(grid) == set(S.SWEEP_LEVEL) == {"out", "resume", "overwrite", "quiet", "platform",
+                                                             "devices"}
     assert set(grid) - set(parsed) == {"p_max", "s_max"}
     for key in set(parsed) & set(grid):
+        if grid[key].repeat:    # a repeatable flag not given parses to None; its consumer takes the default
+            assert parsed[key] is None and key == "base_url", key
+            continue
         assert parsed[key] == grid[key].default, key
+    from ttsjax.policy.vlm.factory import DEFAULT_BASE_URL, base_urls
+
+    assert base_urls(build_parser().parse_args(["run"])) == [DEFAULT_BASE_URL] == [OPTIONS["base_url"].default]
+    assert base_urls(build_parser().parse_args(["run", "--base-url", "http://a/v1", "--base-url", "http://b"])) == [
+        "http://a/v1", "http://b"]
+    assert base_urls(RunOptions(base_url="http://c/v1")) == ["http://c/v1"]
     # the dataclass's own defaults are the same values (a tuple where argparse gets a list)
     for key, value in vars(RunOptions()).items():
         assert (list(value) if isinstance(value, tuple) else value) == OPTIONS[key].default, key
