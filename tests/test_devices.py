@@ -103,3 +103,27 @@ def test_two_host_devices_give_the_records_of_one(tmp_path):
     for k in d1:
         assert d1[k]["chosen"] == d2[k]["chosen"], k
         assert np.max(np.abs(np.array(d1[k]["position"]) - np.array(d2[k]["position"]))) <= POSITION_BOUND_M, k
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(host_cores() < 2, reason="two host devices need two cores")
+def test_two_host_devices_with_a_vlm_server_give_the_records_of_one(tmp_path):
+    from vlm_server import ScriptedServer
+
+    vlm = ["--vlm", "openai", "--model", "scripted", "--image-source", "depth", "--image-size", "32",
+           "--timeout", "5", "--episodes", "4", "--max-decisions", "4"]
+    runs = {}
+    with ScriptedServer() as server:
+        for n in (1, 2):
+            r = ttsjax(["run", *SMALL, *vlm, "--base-url", server.url, "--devices", str(n),
+                        "--out", str(tmp_path / f"d{n}")])
+            assert r.returncode == 0, r.stderr[-3000:]
+            assert f"platform cpu, {n} of {n} device" in r.stderr
+            runs[n] = outcomes(tmp_path / f"d{n}")
+    (e1, d1), (e2, d2) = runs[1], runs[2]
+    assert sorted(e1) == sorted(e2) and len(e1) == 4 and sorted(d1) == sorted(d2)
+    for k in e1:
+        assert (e1[k]["termination"], e1[k]["decisions"], e1[k]["tokens"]) == (
+            e2[k]["termination"], e2[k]["decisions"], e2[k]["tokens"]), k
+        assert abs(e1[k]["ne"] - e2[k]["ne"]) <= POSITION_BOUND_M, k
+    assert all(d1[k]["chosen"] == d2[k]["chosen"] for k in d1)

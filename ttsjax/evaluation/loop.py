@@ -120,9 +120,10 @@ class Evaluator:
         self.env = Environment(config, quad, self.proposer)
         self.pipe = self.env.pipe
         self.n_steps = self.env.n_steps
-        # Jitted once per evaluator: observe / act for a host proposer's step, step for a JAX-native one.
-        self.observe = jax.jit(self.env.observe)
-        self.act = jax.jit(self.env.act)
+        # Jitted once per evaluator: observe / act for a host proposer's step, step for a JAX-native one; over
+        # several devices every argument and result is split along the slots (parameters are taken per slot).
+        self.observe = jax.jit(self._sharded(self.env.observe, 2))
+        self.act = jax.jit(self._sharded(self.env.act, 6))
         if self.mesh is None:
             self.step = aot.StoredStep(jax.jit(self.step_batch), *self._stored_step_place())
         else:   # slots (eps, state, slot_config, the log) split over the mesh; parameters replicated
@@ -132,6 +133,14 @@ class Evaluator:
         self._select = pipeline.make_select(self.pipe)
         self._programs = batching.Programs(self.env)    # the loop's jitted refill / init / tail gather
         self.stats: dict = {}                            # host time by stage of the last run_many (batching)
+
+    def _sharded(self, fn, n_args: int):
+        """fn itself on one device; else fn over the mesh with its `n_args` arguments and its results split
+        along their leading (slot) axis."""
+        if self.mesh is None:
+            return fn
+        d = PartitionSpec("d")
+        return jax.shard_map(fn, mesh=self.mesh, in_specs=(d,) * n_args, out_specs=d, check_vma=False)
 
     @property
     def devices(self) -> int:
