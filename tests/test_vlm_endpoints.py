@@ -173,11 +173,10 @@ def test_cli_two_servers_one_dies_mid_run_the_run_finishes_and_counts_add_up(tmp
     a, b = ScriptedServer(), ScriptedServer()
     cut = threading.Event()
 
-    def die_after_four(k):       # a's 5th request: a goes away, that request's connection too
-        if k > 4 and not cut.is_set():
+    def die_after_four(k):       # from a's 5th request on: a goes away, that request's connection too (as in
+        if k > 4:                # test_vlm_cli's server going away), so a answers 4 requests at most
             cut.set()
-            threading.Thread(target=a.stop, daemon=True).start()
-            time.sleep(0.5)
+            a.stop()
         return 0.0
 
     a.delay = die_after_four
