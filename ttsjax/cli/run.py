@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from ttsjax.cli.common import CliError, EpisodesArgument, add_option_arguments, setup_jax
+from ttsjax.cli.ray_args import add_ray_arguments, ray_options
 from ttsjax.cli.vlm_args import add_vlm_arguments
 from ttsjax.evaluation.options import OPTIONS
 
@@ -32,6 +33,8 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
                         "surrogate and detector knobs replace the defaults; --detect-prob, --false-stop-prob and "
                         "--detector-param given explicitly win over it")
     add_vlm_arguments(p)
+    add_ray_arguments(p, "episodes per task (default: the episodes over the cluster's task slots, at most "
+                         "--batch-size)")
     p.set_defaults(func=cmd_run)
     return p
 
@@ -63,7 +66,14 @@ def cmd_run(args) -> int:
     from ttsjax.evaluation import runspec
     from ttsjax.evaluation.progress import Progress
     from ttsjax.policy import proposers as P
+    from ttsjax.sweep import ray_backend  # Ray itself is imported only with --ray
 
+    ray = ray_options(args)
+    if ray is not None:
+        if args.vlm:
+            raise CliError("--ray runs the JAX-native proposers; run a real VLM (--vlm) without --ray")
+        ray_backend.import_ray()
+        ray_backend.check_address(ray.address)
     splits, eps = runspec.load_episodes(args)
     try:
         config = runspec.eval_config(args, len(eps))
@@ -102,9 +112,15 @@ def cmd_run(args) -> int:
     from ttsjax.policy.vlm.store import ReplayMissing
 
     try:
-        records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
-                                               resume=args.resume, overwrite=args.overwrite, seed=args.seed,
-                                               progress=progress, evaluator=ev)
+        if ray is None:
+            records, metrics, timing = EV.evaluate(eps, config, params, out_dir=out, run_config=run_config,
+                                                   resume=args.resume, overwrite=args.overwrite, seed=args.seed,
+                                                   progress=progress, evaluator=ev)
+        else:
+            records, metrics, timing = ray_backend.evaluate(eps, config, params, ray, out_dir=out,
+                                                            run_config=run_config, resume=args.resume,
+                                                            overwrite=args.overwrite, seed=args.seed,
+                                                            progress=progress)
     except (ConfigMismatchError, FileExistsError, RunFolderError, ReplayMissing) as e:
         progress.close()
         raise CliError(str(e)) from None
@@ -116,6 +132,10 @@ def cmd_run(args) -> int:
         progress.close()
         print(f"\nthe proposer is unavailable ({e}); finished episodes are kept in {out}; "
               "continue with --resume", file=sys.stderr)
+        return 3
+    except ray_backend.ShardFailed as e:
+        progress.close()
+        print(f"\n{e}; finished episodes are kept in {out}; continue with --resume", file=sys.stderr)
         return 3
     finally:
         runspec.close_host(host, out)
