@@ -22,19 +22,23 @@ from ttsjax import cli
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.ray
-# the tiny run of every comparison: 4 ci_ts episodes, rigid body, 8² views, single pass
+# The tiny run of every comparison: 4 ci_ts episodes, rigid body, 8² views, single pass, batches of 2. On two
+# task slots a Ray run's shards have 2 episodes, so every command here shares one compiled step (compiled once
+# by the local run, a persistent-cache hit for every worker): the module costs one compile. The rounding of a
+# shard at another batch size than the local run's is measured by benchmarks/bench_ray.py (docs/scale_ray.md).
 RUN = ["run", "--split", "ci_ts", "--episodes", "4", "--engine", "rigid", "--resolution", "8", "--par", "1",
-       "--ser", "1", "--quiet"]
+       "--ser", "1", "--batch-size", "2", "--quiet"]
 GRID = """[fixed]
 split = "ci_ts"
-episodes = 3
+episodes = 4
 engine = "rigid"
 resolution = 8
+par = 1
 ser = 1
+batch_size = 2
 
 [grid]
-par = [1, 2]
-seed = [0, 1]
+seed = [0, 1]                     # a group each (one run_many call takes one seed), one compiled step
 """
 DISCRETE = ("success", "oracle_success", "stopped_early", "collision", "termination", "decisions", "stop_index",
             "tokens", "split", "difficulty")
@@ -137,7 +141,7 @@ def test_run_on_a_two_node_cluster_matches_the_local_run(cluster_runs):
     ray_metrics = json.loads((cluster_runs["ray"][1] / "metrics.json").read_text())
     local_metrics = json.loads((cluster_runs["local"][1] / "metrics.json").read_text())
     for m in ("SR", "OSR"):
-        assert ray_metrics["CI_TS"][m] == local_metrics["CI_TS"][m]
+        assert ray_metrics["ci_ts"][m] == local_metrics["ci_ts"][m]
     config = json.loads((cluster_runs["ray"][1] / "config.json").read_text())
     assert config["eval"] == json.loads((cluster_runs["local"][1] / "config.json").read_text())["eval"]
 
@@ -158,14 +162,16 @@ def test_sweep_on_the_cluster_matches_the_local_sweep(cluster_runs):
         assert result["rc"] == 0, (name, result["stderr"])
     local, remote = cluster_runs["sweep_local"][1], cluster_runs["sweep_ray"][1]
     names = sorted(p.name for p in local.iterdir() if (p / "config.json").exists())
-    assert len(names) == 4 and names == sorted(p.name for p in remote.iterdir() if (p / "config.json").exists())
+    assert len(names) == 2 and names == sorted(p.name for p in remote.iterdir() if (p / "config.json").exists())
     for name in names:
         assert assert_same_outcomes(remote / name, local / name) <= FLOAT_TOL
     summary = lambda f: (f / "summary.csv").read_text()  # noqa: E731
     assert summary(remote) == summary(local)
     sweep = json.loads((remote / "sweep.json").read_text())
     assert sweep["complete"] and len(sweep["sessions"][-1]["groups"]) == 2
-    assert all(g["ray_tasks"] for g in sweep["sessions"][-1]["groups"])
+    assert all(len(g["ray_tasks"]) == 2 for g in sweep["sessions"][-1]["groups"])   # 4 episodes in shards of 2
+    seed0 = next(n for n in names if n.endswith("_seed0"))                         # the run's settings, seed 0
+    assert assert_same_outcomes(remote / seed0, cluster_runs["local"][1]) <= FLOAT_TOL
 
 
 # ---- user errors: one line, exit 2, nothing written ------------------------------------------------------

@@ -309,3 +309,23 @@ def test_cli_out_errors_exit_2_without_traceback_or_files(tmp_path, capsys):
         assert err.startswith("ttsjax: error: ") and message in err and "Traceback" not in err
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
         "a_file", "mine", "mine/metrics.json"]
+
+
+def test_ttsjax_run_on_a_folder_another_process_is_writing_is_refused(tmp_path, capsys):
+    """Through the CLI, with --overwrite (the worst case): one `ttsjax: error:` line, exit 2, and the writer's
+    committed part, config and lock untouched."""
+    from ttsjax import cli
+
+    out = tmp_path / "run"
+    first = R.RunWriter(out, CONFIG, False, bootstrap=200, consolidate_every=0)
+    first.append(RECORDS[:5], decisions_for(RECORDS[:5]))
+    files = lambda: {p.relative_to(out).as_posix(): p.read_bytes() for p in out.rglob("*") if p.is_file()}  # noqa: E731
+    before = files()
+    rc = cli.main(["run", "--split", "ci_ts", "--episodes", "2", "--engine", "rigid", "--resolution", "8",
+                   "--out", str(out), "--overwrite", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("ttsjax: error: ") and "being written by another process" in err
+    assert files() == before
+    first.finalize()
+    assert R.committed_ids(out) == {r.episode_id for r in RECORDS[:5]}
