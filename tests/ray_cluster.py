@@ -9,8 +9,9 @@ each, under token authentication (RAY_AUTH_MODE=token, a random RAY_AUTH_TOKEN, 
 session files in a temporary folder; this script ends the nodes it started (`Cluster.shutdown`, which stops
 the processes of those nodes by their handles), never with `ray stop`.
 
-PLAN.json: {"result": path, "pause_dir": path, "commands": [{"argv": [...], "kill": bool}, ...]}. Each command
-runs `python -m ttsjax.cli ARGV` with "{address}" replaced by the cluster's address. With "kill", the workers'
+PLAN.json: {"result": path, "pause_dir": path, "commands": [{"argv": [...], "kill": bool, "env": {}}, ...]}. Each
+command runs `python -m ttsjax.cli ARGV` with "{address}" replaced by the cluster's address, its environment
+this script's plus "env". With "kill", the workers'
 test hook (TTSJAX_TEST_RAY_PAUSE, ttsjax/sweep/ray_backend.py) is armed: the first task to finish a decision
 writes its pid and waits, and this script kills that worker (SIGKILL, by its pid) mid-task. The result file
 gets, per command, its exit code, stderr tail, wall time and the killed pid.
@@ -47,7 +48,7 @@ def main(plan_path: str) -> int:
         started, address = time.perf_counter() - t0, cluster.address
         for command in plan["commands"]:
             argv = [a.replace("{address}", address) for a in command["argv"]]
-            results.append(run(argv, pause, command.get("kill", False)))
+            results.append(run(argv, pause, command.get("kill", False), command.get("env", {})))
     finally:
         cluster.shutdown()
         shutil.rmtree(temp, ignore_errors=True)
@@ -56,14 +57,14 @@ def main(plan_path: str) -> int:
     return 0
 
 
-def run(argv, pause: Path, kill: bool) -> dict:
+def run(argv, pause: Path, kill: bool, env: dict) -> dict:
     armed, paused = pause / "armed", pause / "paused"
     paused.unlink(missing_ok=True)
     if kill:
         armed.touch()
     t = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "ttsjax.cli", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, **env})
     killed = None
     try:
         if kill:

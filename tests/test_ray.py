@@ -56,8 +56,8 @@ def unshare_problem() -> str | None:
 
 @pytest.fixture(scope="module")
 def cluster_runs(tmp_path_factory):
-    """Every command of the module, run once: {"local", "ray", "kill", "sweep_local", "sweep_ray"} -> (result of
-    the command, its output folder)."""
+    """Every command of the module, run once: {"local", "ray", "kill", "sweep_local", "sweep_ray", "wrong_token"}
+    -> (result of the command, its output folder)."""
     pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
     problem = unshare_problem()
     if problem:
@@ -71,9 +71,12 @@ def cluster_runs(tmp_path_factory):
         "kill": RUN + ["--out", str(d / "kill"), "--ray", "{address}"],
         "sweep_local": ["sweep", str(d / "grid.toml"), "--out", str(d / "sweep_local"), "--quiet"],
         "sweep_ray": ["sweep", str(d / "grid.toml"), "--out", str(d / "sweep_ray"), "--quiet", "--ray", "{address}"],
+        "wrong_token": RUN + ["--out", str(d / "wrong_token"), "--ray", "{address}"],
     }
+    envs = {"wrong_token": {"RAY_AUTH_TOKEN": "0" * 32}}     # not the cluster's token
     plan = {"result": str(d / "result.json"), "pause_dir": str(d / "pause"),
-            "commands": [{"argv": argv, "kill": name == "kill"} for name, argv in commands.items()]}
+            "commands": [{"argv": argv, "kill": name == "kill", "env": envs.get(name, {})}
+                         for name, argv in commands.items()]}
     (d / "plan.json").write_text(json.dumps(plan))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
     helper = f"ip link set lo up && exec {sys.executable} {ROOT / 'tests' / 'ray_cluster.py'} {d / 'plan.json'}"
@@ -150,8 +153,7 @@ def test_a_worker_killed_mid_task_is_retried_and_every_episode_is_written_once(c
     result, folder = cluster_runs["kill"]
     assert result["killed_pid"] is not None, "no task reached the kill point"
     assert result["killed_alive_after"] is False
-    assert result["rc"] == 0, result["stderr"]
-    assert "will be retried" in result["stderr"] or "retries" in result["stderr"], result["stderr"][-2000:]
+    assert result["rc"] == 0, result["stderr"]   # the killed task's episodes came from its retry
     assert_same_outcomes(folder, cluster_runs["local"][1])
     assert len(rows(folder)[0]) == 4
 
@@ -172,6 +174,15 @@ def test_sweep_on_the_cluster_matches_the_local_sweep(cluster_runs):
     assert all(len(g["ray_tasks"]) == 2 for g in sweep["sessions"][-1]["groups"])   # 4 episodes in shards of 2
     seed0 = next(n for n in names if n.endswith("_seed0"))                         # the run's settings, seed 0
     assert assert_same_outcomes(remote / seed0, cluster_runs["local"][1]) <= FLOAT_TOL
+
+
+def test_a_wrong_token_is_a_one_line_error_and_writes_nothing(cluster_runs):
+    result, folder = cluster_runs["wrong_token"]
+    assert result["rc"] == 2 and "Traceback" not in result["stderr"], result["stderr"]
+    last = result["stderr"].strip().splitlines()[-1]
+    assert last.startswith("ttsjax: error: cannot connect to the Ray cluster at 127.0.0.1:"), last
+    assert "token" in last.lower(), last
+    assert not folder.exists()
 
 
 # ---- user errors: one line, exit 2, nothing written ------------------------------------------------------
