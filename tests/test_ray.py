@@ -185,6 +185,42 @@ def test_a_wrong_token_is_a_one_line_error_and_writes_nothing(cluster_runs):
     assert not folder.exists()
 
 
+# ---- the pieces that need no cluster ---------------------------------------------------------------------
+
+def test_shards_cover_every_item_once_in_order():
+    from ttsjax.sweep import ray_backend as RB
+
+    for n, size in ((0, 3), (1, 3), (7, 3), (8, 2), (5, 9)):
+        parts = RB.chunks(list(range(n)), size)
+        assert [i for p in parts for i in p] == list(range(n))
+        assert all(1 <= len(p) <= size for p in parts)
+    assert RB.run_shard_size(4, 64, 2) == 2 and RB.run_shard_size(1000, 64, 2) == 64
+    assert RB.run_shard_size(3, 64, 8) == 1 and RB.run_shard_size(0, 64, 2) == 1
+
+
+def test_a_map_file_of_your_own_travels_with_the_task(tmp_path):
+    """A worker without the driver's map file flies the episode in a copy of the driver's bytes."""
+    import dataclasses
+
+    from ttsjax.sweep import ray_backend as RB
+    from ttsjax.world import episodes as E
+    from ttsjax.world import maps
+
+    ep = E.load_split("ci_ts")[0]
+    mine = tmp_path / "driver" / "my_map.json"
+    mine.parent.mkdir()
+    mine.write_bytes(maps.episode_map_path(ep).read_bytes())
+    ep = dataclasses.replace(ep, map_file=str(mine))
+    files = RB.map_files([ep])
+    assert files == {str(mine): mine.read_bytes()}
+    worker = tmp_path / "worker"
+    assert RB.local_maps([ep], files, worker)[0].map_file == str(mine)   # the same file here: used as it is
+    mine.unlink()                                                  # a worker on another machine
+    (moved,) = RB.local_maps([ep], files, worker)
+    assert moved.map_file != str(mine) and Path(moved.map_file).read_bytes() == files[str(mine)]
+    assert maps.episode_map(moved).name == maps.load_map(ep.scene).name
+
+
 # ---- user errors: one line, exit 2, nothing written ------------------------------------------------------
 
 def refused(capsys, argv, fragment):

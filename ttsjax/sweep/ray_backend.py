@@ -30,6 +30,7 @@ import os
 import socket
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -87,7 +88,7 @@ def check_address(address: str) -> None:
 
 def probe(address: str) -> None:
     """RayUnavailable unless something accepts TCP connections at HOST:PORT within PROBE_TIMEOUT_S (ray.init
-    alone retries for a minute or more before it gives up on a wrong address)."""
+    alone waits about two minutes (measured, Ray 2.61) before it gives up on a wrong address)."""
     host, port = _host_port(address)
     try:
         socket.create_connection((host, port), timeout=PROBE_TIMEOUT_S).close()
@@ -109,7 +110,9 @@ def connect(options: RayOptions):
         probe(address)
     try:
         if address == "local":
-            ray.init(include_dashboard=False, logging_level=logging.WARNING)
+            with warnings.catch_warnings():   # JAX warns of any fork; Ray's are subprocess fork + exec
+                warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+                ray.init(include_dashboard=False, logging_level=logging.WARNING)
         else:
             ray.init(address=address, logging_level=logging.WARNING)
     except (ConnectionError, TimeoutError, RuntimeError) as e:   # AuthenticationError is a ConnectionError
@@ -172,11 +175,12 @@ def _worker_setup(platforms: str | None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _local_maps(episodes, files: dict[str, bytes]):
-    """Episodes whose map file is missing or differs here point at a copy of the driver's bytes."""
+def local_maps(episodes, files: dict[str, bytes], folder=None):
+    """Episodes whose map file is missing or differs here point at a copy of the driver's bytes, in `folder`
+    (default: the temp folder's ttsjax-ray-maps/), named by their sha256."""
     if not files:
         return list(episodes)
-    folder = Path(tempfile.gettempdir()) / "ttsjax-ray-maps"
+    folder = Path(folder) if folder is not None else Path(tempfile.gettempdir()) / "ttsjax-ray-maps"
     local = {}
     for path, data in files.items():
         p = Path(path)
@@ -224,7 +228,7 @@ def run_shard(config, params, episodes, items, seed: int, platforms: str | None 
     from ttsjax.evaluation import results as R
 
     t0 = time.perf_counter()
-    episodes = _local_maps(episodes, files or {})
+    episodes = local_maps(episodes, files or {})
     ev = _EVALUATORS.get(config)
     if ev is None:
         ev = _EVALUATORS[config] = EV.Evaluator(config)
