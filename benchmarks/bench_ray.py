@@ -11,7 +11,8 @@ each declaring one (--cpus tasks at once: 2 workers on 2 CPUs). Both settings fi
 every worker has compiled its step (each worker process compiles once; the persistent compilation cache
 makes the second one cheap). Per setting: wall seconds and episodes per second; their ratio.
 Overhead: an empty task's round trip (submit, schedule, run, fetch; median of --empty tasks, after a warm-up)
-and, per shard, its wall time (submit to result, Arrow tables included) minus the seconds spent inside it.
+and, per shard run alone on a warm worker, its wall time (submit to result, Arrow tables included) minus the
+seconds spent inside it.
 Floats: the last 2-worker round's episodes and decisions against one local run of the same episodes at batch
 size --local-batch (default: all in one batch): discrete outcomes compared, the largest float differences.
 Timings on a shared machine: quote the ratios, measured side by side.
@@ -131,6 +132,13 @@ def main() -> None:
                 rounds[name].append(wall)
                 infos += info
 
+        # one shard at a time on warm workers: a task's wall minus its in-task time is then Ray's alone
+        # (scheduling, arguments out, Arrow tables back), without queueing behind other shards
+        sequential = []
+        for part in ray_backend.chunks(list(range(len(episodes))), args.shard):
+            sub = [episodes[i] for i in part]
+            sequential += timed_round(ray, settings[f"{cpus} workers"], config, params_ref, sub, args.shard)[1]
+
         @ray.remote(num_cpus=0)
         def empty():
             return None
@@ -154,7 +162,7 @@ def main() -> None:
     local_wall = time.perf_counter() - t
     walls = {name: statistics.median(v) for name, v in rounds.items()}
     one, many = walls["1 worker"], walls[f"{cpus} workers"]
-    overhead = [i["wall_s"] - i["in_task_s"] for i in infos]
+    overhead = [i["wall_s"] - i["in_task_s"] for i in sequential]
     doc = {
         "what": "1 vs N Ray workers on the same shards; Ray's overhead per task (benchmarks/bench_ray.py)",
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "cluster_cpus": cpus,
@@ -169,8 +177,9 @@ def main() -> None:
         "empty_task_round_trip_ms": {"median": 1e3 * statistics.median(trips), "min": 1e3 * min(trips),
                                      "max": 1e3 * max(trips), "n": len(trips)},
         "shard_overhead_s": {"median": statistics.median(overhead), "min": min(overhead), "max": max(overhead),
-                             "n": len(overhead)},
-        "shard_in_task_s_median": statistics.median(i["in_task_s"] for i in infos),
+                             "n": len(overhead), "how": "one shard at a time, warm workers: wall - in-task"},
+        "shard_in_task_s_median": statistics.median(i["in_task_s"] for i in sequential),
+        "timed_round_tasks": infos,
         "local_reference": {"batch_size": local_config.batch_size, "wall_s_incl_compile": local_wall,
                             **rounding(ray_records, ray_tables, local_records, local_tables)},
     }

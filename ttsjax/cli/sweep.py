@@ -64,7 +64,7 @@ def cmd_sweep(args) -> int:
         return 3
     print((sweep.out / "summary.md").read_text().rstrip())
     ran = sum(g["episodes"] for g in result["groups"])
-    wall = sum(g["wall_s"] for g in result["groups"])
+    wall = result["wall_s"] if ray is not None else sum(g["wall_s"] for g in result["groups"])  # groups overlap
     print(f"\n{len(sweep.configs)} configurations; {ran} episodes evaluated in {wall:.1f} s this time; "
           f"results in {sweep.out}/")
     return 0

@@ -144,7 +144,8 @@ def _run_sweep(sweep, overwrite, quiet, argv, evaluators, flush_every, ray) -> d
     session["wall_s"] = time.perf_counter() - t_start
     _write_sweep_json(sweep, sessions, True, argv)
     rows = write_summary(sweep, metrics)
-    return {"out": sweep.out, "rows": rows, "metrics": metrics, "groups": session["groups"], "sweep": sweep}
+    return {"out": sweep.out, "rows": rows, "metrics": metrics, "groups": session["groups"], "sweep": sweep,
+            "wall_s": session["wall_s"]}
 
 
 @dataclasses.dataclass
