@@ -28,6 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
+START_TRIES = 3
 
 def main(plan_path: str) -> int:
     plan = json.loads(Path(plan_path).read_text())
@@ -38,13 +39,28 @@ def main(plan_path: str) -> int:
     temp = tempfile.mkdtemp(prefix="ttsray-", dir="/tmp")   # short: Ray's socket paths must fit 107 bytes
     from ray.cluster_utils import Cluster
 
+    # Ray waits 30 s for a raylet and 60 s for its dashboard process to come up: on a loaded machine (the
+    # tests run under nice) a start can miss that, so a start is tried up to START_TRIES times
+    os.environ.setdefault("RAY_DASHBOARD_STARTUP_TIMEOUT_S", "300")
     results = []
     t0 = time.perf_counter()
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False,
-                                                            "temp_dir": temp})
+    cluster = None
+    for attempt in range(1, START_TRIES + 1):
+        try:
+            cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False,
+                                                                    "temp_dir": temp})
+            cluster.add_node(num_cpus=1)
+            cluster.wait_for_nodes()
+            break
+        except Exception as e:  # Ray raises a bare Exception on a start timeout
+            print(f"ray_cluster: start {attempt} of {START_TRIES} failed: {e}", file=sys.stderr)
+            if cluster is not None:
+                cluster.shutdown()
+                cluster = None
+            if attempt == START_TRIES:
+                shutil.rmtree(temp, ignore_errors=True)
+                raise
     try:
-        cluster.add_node(num_cpus=1)
-        cluster.wait_for_nodes()
         started, address = time.perf_counter() - t0, cluster.address
         for command in plan["commands"]:
             argv = [a.replace("{address}", address) for a in command["argv"]]
