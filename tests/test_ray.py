@@ -179,9 +179,11 @@ def test_sweep_on_the_cluster_matches_the_local_sweep(cluster_runs):
 def test_a_wrong_token_is_a_one_line_error_and_writes_nothing(cluster_runs):
     result, folder = cluster_runs["wrong_token"]
     assert result["rc"] == 2 and "Traceback" not in result["stderr"], result["stderr"]
-    last = result["stderr"].strip().splitlines()[-1]
-    assert last.startswith("ttsjax: error: cannot connect to the Ray cluster at 127.0.0.1:"), last
-    assert "token" in last.lower(), last
+    # Ray's C++ client may log after it (gRPC teardown), so the error is found among the lines, once
+    errors = [line for line in result["stderr"].splitlines() if line.startswith("ttsjax: error: ")]
+    assert len(errors) == 1, result["stderr"]
+    assert errors[0].startswith("ttsjax: error: cannot connect to the Ray cluster at 127.0.0.1:"), errors[0]
+    assert "token" in errors[0].lower(), errors[0]
     assert not folder.exists()
 
 
