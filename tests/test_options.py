@@ -19,9 +19,11 @@ from ttsjax.evaluation.progress import Progress
 def run_defaults() -> dict:
     """`ttsjax run`'s parsed defaults, {dest: value} (no argparse internals; `--detector-param`, a repeatable
     NAME=VALUE flag of the run command, is checked by tests/test_protocol.py, `--surrogate-params FILE` by
-    tests/test_calibrate.py)."""
+    tests/test_calibrate.py, the `--ray*` flags by tests/test_ray.py)."""
     args = vars(build_parser().parse_args(["run"]))
-    return {k: v for k, v in args.items() if k not in ("command", "func", "detector_param", "surrogate_params")}
+    # --ray* (ttsjax/cli/ray_args.py): where a run executes, not what it computes; tests/test_ray.py checks them
+    return {k: v for k, v in args.items() if k not in ("command", "func", "detector_param", "surrogate_params")
+            and not k.startswith("ray")}
 
 
 def test_the_run_parser_and_the_grid_schema_come_from_one_source():

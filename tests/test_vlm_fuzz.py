@@ -97,3 +97,11 @@ def test_a_valid_waypoint_inside_is_always_found(x, y, z, before, after, style, 
     assert r.reason == "ok" and r.xyz == (x, y, z), (text, r)
     resp = {"choices": [{"message": {"content": text}}], "usage": {"prompt_tokens": 3, "completion_tokens": 1}}
     assert parse.parse_waypoint(completion_of([resp], 1).texts[0]).xyz == (x, y, z)
+
+
+def test_a_keyed_waypoint_wins_over_a_number_list_elsewhere():
+    """Found by the fuzz test above: a 3-number list under another key was taken before the nested waypoint."""
+    r = parse.parse_waypoint('{"why": [0, 0, 0], "waypoint": {"x": 0.0, "y": 0.0, "z": 1.0}}')
+    assert r.reason == "ok" and r.xyz == (0.0, 0.0, 1.0)
+    assert parse.parse_waypoint('{"why": "ok", "waypoint": [1, 2, 3]}').xyz == (1.0, 2.0, 3.0)  # a list alone
+    assert parse.parse_waypoint("[4, 5, 6]").xyz == (4.0, 5.0, 6.0)

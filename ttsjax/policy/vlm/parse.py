@@ -135,19 +135,37 @@ def response_texts(response: dict) -> list:
     return texts
 
 
-def _from_obj(obj, depth: int = 0):
+def _from_obj(obj):
+    """The waypoint in a decoded JSON value: an object with x, y, z keys at any depth first (so a 3-number list
+    elsewhere in the reply, e.g. {"why": [0, 0, 0], "waypoint": {...}}, does not hide it), else the first
+    3-element list, depth first."""
+    keyed = _keyed(obj, 0)
+    return keyed if keyed is not None else _triple(obj, 0)
+
+
+def _keyed(obj, depth: int):
+    if depth > _NEST or not isinstance(obj, dict):
+        return None
+    low = {str(k).lower(): v for k, v in obj.items()}
+    if all(k in low for k in "xyz"):
+        return low["x"], low["y"], low["z"]
+    for v in obj.values():
+        got = _keyed(v, depth + 1)
+        if got is not None:
+            return got
+    return None
+
+
+def _triple(obj, depth: int):
     if depth > _NEST:
         return None
-    if isinstance(obj, dict):
-        low = {str(k).lower(): v for k, v in obj.items()}
-        if all(k in low for k in "xyz"):
-            return low["x"], low["y"], low["z"]
-        for v in obj.values():
-            got = _from_obj(v, depth + 1) if isinstance(v, (dict, list)) else None
-            if got is not None:
-                return got
     if isinstance(obj, list) and len(obj) == 3 and all(isinstance(v, (int, float, str)) for v in obj):
         return tuple(obj)
+    if isinstance(obj, dict):
+        for v in obj.values():
+            got = _triple(v, depth + 1)
+            if got is not None:
+                return got
     return None
 
 
