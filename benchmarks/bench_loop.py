@@ -33,6 +33,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from start_batch import start_batch  # noqa: E402  (benchmarks/, the script's folder)
 
 from ttsjax.cli.common import setup_jax  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
@@ -47,11 +48,7 @@ except ImportError:
 def fused_step_seconds(ev, eps, pads, params, repeats):
     """Median seconds of one fused decision step on the first B episodes at their start poses."""
     b = ev.config.batch_size
-    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
-    items = [jax.device_get(ev.env.load(e, i, pads)) for i, e in enumerate(eps[:b])]
-    batch = stack(items)
-    state = stack([jax.device_get(ev.env.init(jax.tree.map(jax.numpy.asarray, it), 0, i))
-                   for i, it in enumerate(items)])
+    batch, state = start_batch(ev, eps[:b], pads)
     stacked, slot_config = EV.stack_params([params]), np.zeros(b, np.int32)
     jax.block_until_ready(ev.step(batch, state, stacked, slot_config))
     times = []

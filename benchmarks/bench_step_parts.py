@@ -23,6 +23,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from start_batch import start_batch  # noqa: E402  (benchmarks/, the script's folder)
 
 from ttsjax.evaluation import loop as EV  # noqa: E402
 from ttsjax.evaluation import protocol  # noqa: E402
@@ -67,11 +68,7 @@ def main():
                             **overrides(variant))
         ev = EV.Evaluator(cfg)
         params = ev.default_params()
-        pads = ev.env.pads(eps)
-        items = [ev.env.load(e, i, pads) for i, e in enumerate(eps)]
-        stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
-        batch = stack(items)
-        state = stack([ev.env.init(it, 0, i) for i, it in enumerate(items)])
+        batch, state = start_batch(ev, eps)
         keys = jax.vmap(lambda k: jax.random.split(k, 3))(state.key)
         decide = jax.jit(jax.vmap(ev.env.decide, in_axes=(0, 0, 0, None)))
         obs = ev.observe(batch, state)
