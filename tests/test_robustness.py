@@ -3,6 +3,7 @@ experiments/sensitivity.py): summary statistics against NumPy, the ensemble's to
 generations, resume after a partial run, the `--reflection noop` regime, and bad input as one error line."""
 
 import argparse
+import dataclasses
 import json
 import math
 import subprocess
@@ -147,6 +148,30 @@ def test_reflection_noop_sets_the_noop_knobs_and_neutral_is_unchanged():
     for k, v in P.REFLECTION_NEUTRAL.items():
         assert float(getattr(got["neutral"], k)) == v
     assert float(got["neutral"].anchor) == 0.5
+
+
+def test_hint_free_arms_compile_without_hints_and_the_rest_with_the_protocols(tmp_path):
+    from ttsjax.calibrate import fit
+    from ttsjax.evaluation import runspec
+
+    targets, _ = tiny_targets(tmp_path)
+    args = fit.Setup(targets=targets, dims=[], engine="rigid", resolution=8, batch_size=8,
+                     max_decisions=6).run_args(split="ci_ts", episodes=2, surrogate_params=None)
+    _s, episodes = runspec.load_episodes(args)
+    names = ("ers_vs_single_paper", "ers_vs_single_paper_no_hints")
+    chosen = [c for c in R.CONCLUSIONS if c.name in names]
+    bench = R.ConclusionBench(args, episodes, max_settings=1, conclusions=chosen)
+    levels = {arm.key: bench.base[arm][0].config.assistant for arms in bench.groups.values() for arm in arms}
+    assert levels == {R.SINGLE.key: "L1", R.Arm("paper").key: "L1",
+                      R.SINGLE_NO_HINTS.key: "none", R.Arm("paper", assistant="none").key: "none"}
+    assert len(bench.groups) == 4                      # hints are static: their own programs
+    # every hint-free conclusion pairs two hint-free arms, and has a hinted twin with the same arms otherwise
+    for c in R.CONCLUSIONS:
+        if c.name.endswith("_no_hints"):
+            assert c.a.assistant == c.b.assistant == "none"
+            twin = next(t for t in R.CONCLUSIONS if t.name == c.name.removesuffix("_no_hints"))
+            assert (twin.a, twin.b) == (dataclasses.replace(c.a, assistant=None),
+                                        dataclasses.replace(c.b, assistant=None))
 
 
 # ---- resume ----------------------------------------------------------------------------------------------

@@ -4,8 +4,8 @@ effect on common random numbers, flown as batched programs.
 
 A *conclusion* is a paired difference of success rates, B - A in points, on the same episodes and random draws
 (`EvalConfig.streams = "crn"`): e.g. ERS (Par 3, Ser 2) minus the single pass under `paper` safety. Its *arms*
-are grouped by their static settings (safety, goal mode) and their Par and Ser; each group is one compiled program
-(`p_max` / `s_max` its Par / Ser: an arm never pays for another's calls), and a chunk of settings is one
+are grouped by their static settings (safety, goal mode, hints) and their Par and Ser; each group is one compiled
+program (`p_max` / `s_max` its Par / Ser: an arm never pays for another's calls), and a chunk of settings is one
 `Evaluator.run_many` call per group, every (setting, arm) pair a slot configuration, as `ttsjax sweep` and
 `ttsjax calibrate` run theirs.
 
@@ -48,23 +48,27 @@ class RobustnessError(SettingsError):
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-    """One configuration of a conclusion: static safety and goal mode, traced Par, Ser and reflection regime."""
+    """One configuration of a conclusion: static safety, goal mode and assistant level, traced Par, Ser and
+    reflection regime. assistant None: the protocol's (the baseline's L1 hint at every decision); "none": no
+    hints."""
 
     safety: str
     goal_mode: str = "oracle"
     par: int = 3
     ser: int = 2
     reflection: str = "helps"
+    assistant: str | None = None
 
     @property
     def key(self) -> str:
-        return f"{self.safety}-{self.goal_mode}-p{self.par}s{self.ser}-{self.reflection}"
+        hints = "" if self.assistant is None else f"-{self.assistant}"
+        return f"{self.safety}-{self.goal_mode}-p{self.par}s{self.ser}-{self.reflection}{hints}"
 
     @property
     def group(self) -> tuple:
         """The compiled program it runs in: its static settings and its own Par / Ser as the maxima (arms of
         other Par or Ser in one program would pay for its largest Par x Ser on every decision)."""
-        return self.safety, self.goal_mode, self.par, self.ser
+        return self.safety, self.goal_mode, self.assistant, self.par, self.ser
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,11 +84,22 @@ class Conclusion:
 
 
 SINGLE = Arm("paper", par=1, ser=1)     # one candidate: the safety term never matters
+SINGLE_NO_HINTS = Arm("paper", par=1, ser=1, assistant="none")
 CONCLUSIONS = (
     Conclusion("ers_vs_single_paper", "ERS (3, 2) - single pass, paper safety", SINGLE, Arm("paper"), -1,
                "README Table 1 (baseline protocol): 21.9 vs 30.5; results/crn paired: -7 to -10"),
     Conclusion("ers_vs_single_paper_view", "ERS (3, 2) - single pass, paper_view safety", SINGLE,
                Arm("paper_view"), -1, "README Table 1: 28.6 vs 30.5"),
+    Conclusion("ers_vs_single_corridor", "ERS (3, 2) - single pass, corridor safety", SINGLE, Arm("corridor"), +1,
+               "README paired Table 1: +16.9 [+14.9, +18.8]"),
+    Conclusion("ers_vs_single_paper_no_hints", "ERS (3, 2) - single pass, paper safety, no hints", SINGLE_NO_HINTS,
+               Arm("paper", assistant="none"), +1, "README paired Table 1 (no hints): +7.3 [+6.1, +8.5]"),
+    Conclusion("ers_vs_single_paper_view_no_hints", "ERS (3, 2) - single pass, paper_view safety, no hints",
+               SINGLE_NO_HINTS, Arm("paper_view", assistant="none"), +1,
+               "README paired Table 1 (no hints): +7.9 [+6.7, +9.2]"),
+    Conclusion("ers_vs_single_corridor_no_hints", "ERS (3, 2) - single pass, corridor safety, no hints",
+               SINGLE_NO_HINTS, Arm("corridor", assistant="none"), +1,
+               "README paired Table 1 (no hints): +5.1 [+4.0, +6.3]"),
     Conclusion("ers_vs_single_paper_pixel", "ERS (3, 2) - single pass, paper_pixel safety", SINGLE,
                Arm("paper_pixel"), -1, "no measured row; scoring.py: equals paper_view almost everywhere"),
     Conclusion("corridor_vs_paper", "ERS (3, 2): corridor - paper safety", Arm("paper"), Arm("corridor"), +1,
@@ -137,8 +152,9 @@ class ConclusionBench:
         for arm in conclusion_arms(self.conclusions):
             groups.setdefault(arm.group, []).append(arm)
         self.groups, self.base, self.configs = groups, {}, {}
-        for (safety, goal, _par, _ser), arms in groups.items():
-            args = argparse.Namespace(**{**vars(run_args), "safety": safety, "goal_mode": goal})
+        for (safety, goal, assistant, _par, _ser), arms in groups.items():
+            hints = {} if assistant is None else {"assistant": assistant}
+            args = argparse.Namespace(**{**vars(run_args), "safety": safety, "goal_mode": goal, **hints})
             n_items = max_settings * len(arms) * len(self.episodes)
             config = runspec.eval_config(args, n_items, max(a.par for a in arms), max(a.ser for a in arms))
             if config not in evaluators:
