@@ -79,6 +79,21 @@ def test_effects_are_paired_differences_with_a_paired_interval():
         means = diff[s][idx].mean(1)
         np.testing.assert_allclose(out["ci"][s], np.percentile(means, [2.5, 97.5]))
         assert out["ci"][s][0] >= 0                   # every paired resample is >= 0
+    pooled = diff.mean(0)                             # per episode, averaged over the settings
+    mean, lo, hi = out["pooled"]
+    assert mean == pytest.approx(np.mean(out["effect"]))
+    np.testing.assert_allclose([lo, hi], np.percentile(pooled[idx].mean(1), [2.5, 97.5]))
+
+
+def test_spread_net_of_noise_is_zero_for_pure_noise_and_the_true_sd_for_a_real_spread():
+    rng = np.random.default_rng(5)
+    se = 4.0
+    noise = rng.normal(0, se, 4000)
+    ci = np.stack([noise - 1.96 * se, noise + 1.96 * se], 1)
+    assert R.spread_sd(noise, ci) < 0.5                               # all of it is episode noise
+    true = rng.normal(0, 3.0, 4000)
+    assert R.spread_sd(true + noise, ci + true[:, None]) == pytest.approx(3.0, abs=0.3)
+    assert R.spread_sd(np.array([1.0]), np.array([[0.0, 2.0]])) == 0.0
 
 
 # ---- the ensemble filter ---------------------------------------------------------------------------------

@@ -195,7 +195,9 @@ class ConclusionBench:
 def effects(success: dict, conclusions=CONCLUSIONS, bootstrap: int = 1000, seed: int = 0) -> dict:
     """{conclusion: {"effect": (S,), "ci": (S, 2), "a": (S,), "b": (S,)}} in SR points, from {arm key: success
     (S, E)}: the effect is mean(b) - mean(a) over the episodes, its interval a paired percentile bootstrap
-    (`ttsjax.evaluation.compare.paired_bootstrap`, one set of resampled episodes shared by every setting)."""
+    (`ttsjax.evaluation.compare.paired_bootstrap`, one set of resampled episodes shared by every setting).
+    "pooled": (mean, lo, hi), the ensemble's mean effect, its interval the same bootstrap over episodes of the
+    per-episode difference averaged over the settings (the settings are taken as given, not resampled)."""
     from ttsjax.evaluation import compare as CMP
 
     out = {}
@@ -204,8 +206,20 @@ def effects(success: dict, conclusions=CONCLUSIONS, bootstrap: int = 1000, seed:
         b = np.asarray(success[c.b.key], np.float64) * 100
         index = CMP.resample_index(a.shape[1], bootstrap, seed)
         ci = np.array([CMP.paired_bootstrap(b[s] - a[s], index) for s in range(a.shape[0])]).reshape(-1, 2)
-        out[c.name] = {"effect": b.mean(1) - a.mean(1), "ci": ci, "a": a.mean(1), "b": b.mean(1)}
+        pooled = (b - a).mean(0)
+        out[c.name] = {"effect": b.mean(1) - a.mean(1), "ci": ci, "a": a.mean(1), "b": b.mean(1),
+                       "pooled": (float(pooled.mean()), *CMP.paired_bootstrap(pooled, index))}
     return out
+
+
+def spread_sd(effect: np.ndarray, ci: np.ndarray) -> float:
+    """The settings' spread of effects net of episode noise: sqrt(max(0, var(effects) - mean(se^2))), se = a
+    setting's 95 % interval width / 3.92 (a method-of-moments estimate of the between-setting sd)."""
+    effect, ci = np.asarray(effect, np.float64), np.asarray(ci, np.float64).reshape(-1, 2)
+    if effect.size < 2:
+        return 0.0
+    se = (ci[:, 1] - ci[:, 0]) / (2 * Z95)
+    return float(np.sqrt(max(0.0, np.var(effect, ddof=1) - np.mean(se ** 2))))
 
 
 def summarise(effect_rows: dict, conclusions=CONCLUSIONS) -> list[dict]:
@@ -221,19 +235,25 @@ def summarise(effect_rows: dict, conclusions=CONCLUSIONS) -> list[dict]:
                      "holds": float(np.mean(np.sign(e) == c.claim)), "positive": float(np.mean(e > 0)),
                      "negative": float(np.mean(e < 0)), "median": float(np.median(e)),
                      "p05": float(np.percentile(e, 5)), "p95": float(np.percentile(e, 95)),
-                     "significant": float(np.mean(sure))})
+                     "significant": float(np.mean(sure)), "spread_sd": spread_sd(e, ci)})
+        if "pooled" in effect_rows[c.name]:
+            rows[-1]["pooled"] = [float(v) for v in effect_rows[c.name]["pooled"]]
     return rows
 
 
 def summary_markdown(rows: list[dict], reference: dict | None = None) -> str:
     """The "How robust is each conclusion" table: claim, fraction where its sign holds, median, 5-95 % range;
     `reference` {conclusion: (effect, lo, hi)}: the hand-set default's effect and paired interval."""
-    head = "| conclusion (B - A, SR points) | claimed sign | sign holds | median | 5-95 % range | CI excludes 0 |"
+    head = ("| conclusion (B - A, SR points) | claimed sign | sign holds | median | 5-95 % range | CI excludes 0 | "
+            "ensemble mean [95 %] | spread net of noise (sd) |")
     lines = [head + (" default knobs [95 %] |" if reference else ""),
-             "|---|---|---|---|---|---|" + ("---|" if reference else "")]
+             "|---|---|---|---|---|---|---|---|" + ("---|" if reference else "")]
     for r in rows:
+        pooled = r.get("pooled")
+        mean = f"{pooled[0]:+.1f} [{pooled[1]:+.1f}, {pooled[2]:+.1f}]" if pooled else "–"
         line = (f"| {r['label']} | {'+' if r['claim'] > 0 else '-'} | {100 * r['holds']:.0f} % of {r['n']} | "
-                f"{r['median']:+.1f} | [{r['p05']:+.1f}, {r['p95']:+.1f}] | {100 * r['significant']:.0f} % |")
+                f"{r['median']:+.1f} | [{r['p05']:+.1f}, {r['p95']:+.1f}] | {100 * r['significant']:.0f} % | "
+                f"{mean} | {r.get('spread_sd', 0.0):.1f} |")
         if reference:
             e, lo, hi = reference[r["name"]]
             line += f" {e:+.1f} [{lo:+.1f}, {hi:+.1f}] |"
