@@ -27,9 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 # The knobs the issue names, each over a range around its default (default in brackets): how often the model looks
 # where it flies [0.85], how far each proposal drops [0.8 m], how often a refinement shortens a blocked plan [0.5;
 # with p_correct 0.4 the two stay <= 1], the neutral round's pull toward the plan [0.5], the Explore calls'
-# correlation [0: independent].
+# correlation [0: independent], and how often the single pass follows the L1 hint [0.2] (the README's sign of
+# "ERS vs single pass" turns on the hints).
 DEFAULT_KNOBS = ("surrogate.p_obstacle_aware=0.6:0.98,surrogate.down_bias=0:2,surrogate.p_avoid=0.2:0.6,"
-                 "surrogate.anchor=0:1,surrogate.candidate_correlation=0:0.8")
+                 "surrogate.anchor=0:1,surrogate.candidate_correlation=0:0.8,surrogate.p_follow_hint=0.05:0.5")
 
 
 def parser():
