@@ -152,7 +152,7 @@ def run(a, argv=None) -> int:
     runspec.resolve_splits(a.split)
     out = Path(a.out or ROOT / "results" / "robustness" / a.name)
     plan = {k: v for k, v in vars(a).items() if k not in ("out", "overwrite", "quiet", "name")}
-    plan["conclusions"] = [dataclasses.asdict(c) for c in R.CONCLUSIONS]
+    plan["arms"] = R.plan_arms()
     R.check_folder(out, plan, a.overwrite, "robustness")
     command = "python experiments/robustness.py " + " ".join(sys.argv[1:] if argv is None else argv)
 

@@ -18,7 +18,6 @@ its paired bootstrap 95 % interval), summary.md (the table) and tornado.png.
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -100,7 +99,7 @@ def run(a, argv=None) -> int:
     runspec.resolve_splits(a.split)
     out = Path(a.out or ROOT / "results" / "sensitivity" / a.name)
     plan = {k: v for k, v in vars(a).items() if k not in ("out", "overwrite", "quiet", "name")}
-    plan["conclusions"] = [dataclasses.asdict(c) for c in R.CONCLUSIONS]
+    plan["arms"] = R.plan_arms()
     R.check_folder(out, plan, a.overwrite, "sensitivity")
     out.mkdir(parents=True, exist_ok=True)
     command = "python experiments/sensitivity.py " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -165,6 +165,14 @@ def test_reflection_noop_sets_the_noop_knobs_and_neutral_is_unchanged():
     assert float(got["neutral"].anchor) == 0.5
 
 
+def test_a_runs_plan_names_its_arms_so_a_claim_can_change_without_reflying():
+    edited = [dataclasses.replace(c, claim=-c.claim, source="edited") for c in R.CONCLUSIONS]
+    assert R.plan_arms(edited) == R.plan_arms()
+    extra = R.Conclusion("x", "x", R.SINGLE, R.Arm("geometric"), +1, "test")
+    assert R.plan_arms([*R.CONCLUSIONS, extra]) == R.plan_arms() + [R.Arm("geometric").key]
+    assert len(set(R.plan_arms())) == len(R.plan_arms())
+
+
 def test_hint_free_arms_compile_without_hints_and_the_rest_with_the_protocols(tmp_path):
     from ttsjax.calibrate import fit
     from ttsjax.evaluation import runspec

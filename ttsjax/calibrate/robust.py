@@ -101,7 +101,8 @@ CONCLUSIONS = (
                SINGLE_NO_HINTS, Arm("corridor", assistant="none"), +1,
                "README paired Table 1 (no hints): +5.1 [+4.0, +6.3]"),
     Conclusion("ers_vs_single_paper_pixel", "ERS (3, 2) - single pass, paper_pixel safety", SINGLE,
-               Arm("paper_pixel"), -1, "no measured row; scoring.py: equals paper_view almost everywhere"),
+               Arm("paper_pixel"), +1, "no earlier claim (no Table 1 row): the sign the ensemble found, "
+               "+30 over its settings; the published RoI read around the candidate's own pixel"),
     Conclusion("corridor_vs_paper", "ERS (3, 2): corridor - paper safety", Arm("paper"), Arm("corridor"), +1,
                "README (legacy protocol): 52.3 vs 20.1"),
     Conclusion("best_of_n_vs_ers", "best-of-6 - ERS (3, 2) at 6 calls, corridor", Arm("corridor"),
@@ -119,6 +120,12 @@ CONCLUSIONS = (
 def conclusion_arms(conclusions=CONCLUSIONS) -> list[Arm]:
     """The distinct arms, in first-use order."""
     return list(dict.fromkeys(a for c in conclusions for a in (c.a, c.b)))
+
+
+def plan_arms(conclusions=CONCLUSIONS) -> list[str]:
+    """What a run's chunk files depend on, for its plan: the arms' keys. A conclusion's claim, label or source
+    only enters the summary, so editing one (or adding a conclusion over the same arms) reuses every chunk."""
+    return [a.key for a in conclusion_arms(conclusions)]
 
 
 def arm_params(base, knobs: dict, reflection: str):
