@@ -254,7 +254,7 @@ def figure(path: Path, eff: dict, rows: list[dict], reference: dict) -> None:
     ax.axvline(0, color="grey", lw=1)
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([f"{r['label']}  ({100 * r['holds']:.0f} %)" for r in rows[::-1]], fontsize=8)
-    ax.set_xlabel("effect, SR points (B - A); dots: settings, bar: 5-95 %, |: median, red: default knobs")
+    ax.set_xlabel("B - A, SR points. dots: settings; bar: 5-95 %; |: median; red: default knobs", fontsize=9)
     ax.set_title("How robust is each conclusion (claimed sign holds in the % given)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
