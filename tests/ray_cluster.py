@@ -37,6 +37,13 @@ def main(plan_path: str) -> int:
     os.environ.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=secrets.token_hex(16),
                       TTSJAX_TEST_RAY_PAUSE=str(pause))
     temp = tempfile.mkdtemp(prefix="ttsray-", dir="/tmp")   # short: Ray's socket paths must fit 107 bytes
+    # `Cluster` writes the head's address to the *default* temp dir's ray_current_cluster whatever temp_dir the
+    # nodes use, and does not create that folder: on a machine where Ray never ran, /tmp/ray is missing
+    try:
+        from ray._common.utils import get_ray_address_file
+        Path(get_ray_address_file(None)).parent.mkdir(parents=True, exist_ok=True)
+    except ImportError:        # another Ray version: its default folder
+        Path(tempfile.gettempdir(), "ray").mkdir(exist_ok=True)
     from ray.cluster_utils import Cluster
 
     # Ray waits 30 s for a raylet and 60 s for its dashboard process to come up: on a loaded machine (the

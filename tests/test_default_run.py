@@ -3,8 +3,11 @@ committed before the package layout (results/reference/default_run/, written by 
 at the commit before it, when these rules were the default).
 
 The byte-for-byte check is the script (`python experiments/check_default_run.py`); here the discrete outcomes
-must be exactly the reference's and the floats within 1e-9 relative, so a refactor that changes behaviour fails
-the suite while a different CPU's last-ulp rounding alone would not.
+must be exactly the reference's and the floats within 1e-4 m (or 1e-6 relative), so a refactor that changes
+behaviour fails the suite while another CPU's float32 rounding alone does not: on a fresh AMD EPYC machine
+(2026-12-22) every discrete column matched and the floats differed by up to 3.1e-5 m (waypoints, path) and
+1.6e-5 m (NE), a few float32 ulps carried through whole flights. The earlier bound, 1e-9 relative, is below one
+float32 ulp (1.2e-7), so it asked for bit-identical floats after all.
 """
 
 import importlib.util
@@ -35,7 +38,7 @@ def _close(a, b) -> bool:
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
     if isinstance(a, float) and isinstance(b, float):
-        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-4)
     return a == b
 
 
