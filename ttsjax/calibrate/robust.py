@@ -102,7 +102,7 @@ CONCLUSIONS = (
                "README paired Table 1 (no hints): +5.1 [+4.0, +6.3]"),
     Conclusion("ers_vs_single_paper_pixel", "ERS (3, 2) - single pass, paper_pixel safety", SINGLE,
                Arm("paper_pixel"), +1, "no earlier claim (no Table 1 row): the sign the ensemble found, "
-               "+30 over its settings; the published RoI read around the candidate's own pixel"),
+               "+27.6 in results/robustness/ensemble; the published RoI read around the candidate's own pixel"),
     Conclusion("corridor_vs_paper", "ERS (3, 2): corridor - paper safety", Arm("paper"), Arm("corridor"), +1,
                "README (legacy protocol): 52.3 vs 20.1"),
     Conclusion("best_of_n_vs_ers", "best-of-6 - ERS (3, 2) at 6 calls, corridor", Arm("corridor"),
