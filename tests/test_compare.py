@@ -82,6 +82,7 @@ def test_compare_agrees_with_a_plain_numpy_paired_bootstrap(two_runs, capsys):
     va, vb = (plain(pq.read_table(d / "episodes.parquet")) for d in (a, b))
     ids = sorted(va)
     assert got["runs"] == [str(a), str(b)] and got["n"] == len(ids) == 8
+    assert got["protocols"] == [json.loads((d / "config.json").read_text())["protocol"] for d in (a, b)]
     (comp,) = got["comparisons"]
     assert comp["run"] == str(b) and list(comp["metrics"]) == ["SR", "OSR", "SPL", "NE"]
     idx = np.random.default_rng(4).integers(0, len(ids), size=(3000, len(ids)))    # the documented resamples

@@ -116,8 +116,9 @@ def check_settings(bootstrap: int, seed: int) -> None:
 
 def compare_runs(folders: Sequence, bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = 0) -> dict:
     """Every run after the first compared with the first (module docstring):
-    {"runs": [folder, ...], "n": episodes, "comparisons": [{"run": folder, "metrics": {name: {"a": mean,
-    "b": mean, "diff": b - a, "ci": [lo, hi], "p": McNemar p or None}}}]}. Means of SR, OSR, SPL in %, NE in m."""
+    {"runs": [folder, ...], "protocols": [each run's protocol from its config.json, None if unrecorded],
+    "n": episodes, "comparisons": [{"run": folder, "metrics": {name: {"a": mean, "b": mean, "diff": b - a,
+    "ci": [lo, hi], "p": McNemar p or None}}}]}. Means of SR, OSR, SPL in %, NE in m."""
     folders = [str(f) for f in folders]
     if len(folders) < 2:
         raise CompareError(f"compare needs at least two runs, got {len(folders)}")
@@ -141,18 +142,25 @@ def compare_runs(folders: Sequence, bootstrap: int = DEFAULT_BOOTSTRAP, seed: in
             p = mcnemar_p(va > 0, vb > 0) if metric in PAIRED_TESTS else None
             out[metric] = {"a": a, "b": b, "diff": b - a, "ci": [lo, hi], "p": p}
         comparisons.append({"run": name, "metrics": out})
-    return {"runs": folders, "n": len(ids), "comparisons": comparisons}
+    return {"runs": folders, "protocols": [run_config(f).get("protocol") for f in folders], "n": len(ids),
+            "comparisons": comparisons}
 
 
-def run_settings(folder) -> str:
-    """"seed S, streams X" of a run folder's config.json ("" when it has none)."""
+def run_config(folder) -> dict:
+    """A run folder's config.json, {} when it has none or it is unreadable."""
     try:
         cfg = json.loads((Path(folder) / "config.json").read_text())
     except (OSError, ValueError):
+        return {}
+    return cfg if isinstance(cfg, dict) else {}
+
+
+def run_settings(folder) -> str:
+    """"protocol P, seed S, streams X" of a run folder's config.json ("" when it has none)."""
+    cfg = run_config(folder)
+    if not cfg:
         return ""
-    if not isinstance(cfg, dict):
-        return ""
-    out = f"seed {cfg.get('seed')}"
+    out = f"protocol {cfg.get('protocol', 'legacy (written before the option)')}, seed {cfg.get('seed')}"
     if isinstance(cfg.get("eval"), dict):       # a run written before the option drew legacy streams
         out += f", streams {cfg['eval'].get('streams', 'legacy (written before the option)')}"
     return out
