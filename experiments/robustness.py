@@ -220,10 +220,12 @@ def run(a, argv=None) -> int:
     reference_row = {c: (float(ref_eff[c]["effect"][0]), *map(float, ref_eff[c]["ci"][0])) for c in ref_eff}
     timing = {"screen_s": screen["wall_s"], "effects_s": sum(d["wall_s"] for d in docs) + ref_doc["wall_s"],
               "this_session_s": time.perf_counter() - t_all}
-    R.write_json(out / "summary.json", {"rows": rows, "reference": reference_row, "reference_knobs": reference,
+    R.write_json(out / "summary.json", {"protocol": args.protocol, "rows": rows, "reference": reference_row,
+                                        "reference_knobs": reference,
                                         "settings": len(ensemble), "episodes": len(ids), "split": a.split,
                                         "timing": timing, "screen": {k: v for k, v in screen.items() if k != "draws"}})
-    text = (f"# How robust is each conclusion ({len(ensemble)} settings x {len(ids)} {a.split} episodes)\n\n"
+    text = (f"# How robust is each conclusion ({len(ensemble)} settings x {len(ids)} {a.split} episodes, "
+            f"{args.protocol} protocol)\n\n"
             + R.summary_markdown(rows, reference_row)
             + f"\nEnsemble: {screen['kept']} of {screen['screened']} screened settings consistent with "
               f"{targets.name} on {', '.join(targets.splits)} at tolerance scale {a.tolerance_scale:g}; "

@@ -125,10 +125,11 @@ def run(a, argv=None) -> int:
     for r in rows:
         i = index.get(id(r), 0)        # an end equal to the default: the default's flights
         r["effects"] = {c: {f: eff[c][f][i] for f in ("effect", "ci", "a", "b")} for c in eff}
-    R.write_json(out / "effects.json", {"episodes": len(bench.ids), "split": a.split, "settings": rows,
+    R.write_json(out / "effects.json", {"episodes": len(bench.ids), "split": a.split, "protocol": args.protocol,
+                                        "settings": rows,
                                         "wall_s": sum(d["wall_s"] for d in docs),
                                         "this_session_s": time.perf_counter() - t0})
-    text = markdown(rows, dims, command, len(bench.ids), a.split)
+    text = markdown(rows, dims, command, len(bench.ids), a.split, args.protocol)
     from ttsjax.world.files import atomic_write_text
 
     atomic_write_text(out / "summary.md", text)
@@ -159,10 +160,11 @@ def table_rows(rows, dims):
     return out
 
 
-def markdown(rows, dims, command, episodes, split) -> str:
+def markdown(rows, dims, command, episodes, split, protocol) -> str:
     default = rows[0]["effects"]
-    lines = [f"# Sensitivity, one knob at a time ({episodes} {split} episodes; SR points, B - A, paired bootstrap "
-             "95 %)", "", "| conclusion | default knobs | knob | low | effect at low | high | effect at high |",
+    lines = [f"# Sensitivity, one knob at a time ({episodes} {split} episodes, {protocol} protocol; SR points, B - A, "
+             "paired bootstrap 95 %)", "",
+             "| conclusion | default knobs | knob | low | effect at low | high | effect at high |",
              "|---|---|---|---|---|---|---|"]
     for c, knob, lo_label, lo, hi_label, hi in table_rows(rows, dims):
         lines.append(f"| {c.label} | {_fmt(default[c.name])} | {knob} | {lo_label} | {_fmt(lo)} | {hi_label} | "
