@@ -32,7 +32,9 @@ def user_error(message) -> int:
 def run_command(func, args) -> int:
     """Run a parsed command; a user error (`USER_ERRORS`) prints `ttsjax: error: ...` and gives 2."""
     try:
-        return int(func(args) or 0)
+        code = int(func(args) or 0)
+        sys.stdout.flush()    # output still buffered when the reader left fails here, not in the exit-time flush
+        return code
     except USER_ERRORS as e:
         return user_error(e)
     except BrokenPipeError:   # `ttsjax ... | head`: the reader closed standard output (the VLM client handles its
