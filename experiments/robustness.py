@@ -94,7 +94,7 @@ def screen_prior(a, out, targets, dims, log):
     from ttsjax.calibrate import robust as R
 
     setup = fit.Setup(targets=targets, dims=dims, population=a.chunk, episodes=a.fit_episodes, seed=a.seed,
-                      engine=a.engine, resolution=a.resolution, batch_size=a.batch_size)
+                      engine=a.engine, resolution=a.resolution, batch_size=a.batch_size, base=R.STUDY_BASE)
     sim = fit.Simulator(setup, max_settings=a.chunk)
     n = {s: sum(e.split == s for e in sim.episodes) for s in sim.splits}
     start = sim.start_knobs(dims)
@@ -196,7 +196,7 @@ def run(a, argv=None) -> int:
 
     args = fit.Setup(targets=targets, dims=dims, engine=a.engine, resolution=a.resolution,
                      batch_size=a.batch_size, seed=a.seed).run_args(split=a.split, episodes=a.episodes,
-                                                                     surrogate_params=None)
+                                                                     surrogate_params=R.STUDY_BASE)
     _splits, episodes = runspec.load_episodes(args)
     bench = R.ConclusionBench(args, episodes, max_settings=a.chunk)
     ids = bench.ids

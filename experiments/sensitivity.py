@@ -109,7 +109,7 @@ def run(a, argv=None) -> int:
     flown = [r for r in rows if not r.get("same_as_default")]
     args = fit.Setup(targets=T.load_targets(), dims=dims, engine=a.engine, resolution=a.resolution,
                      batch_size=a.batch_size, seed=a.seed).run_args(split=a.split, episodes=a.episodes,
-                                                                     surrogate_params=None)
+                                                                     surrogate_params=R.STUDY_BASE)
     _splits, episodes = runspec.load_episodes(args)
     t0 = time.perf_counter()
     bench = R.ConclusionBench(args, episodes, max_settings=a.chunk)

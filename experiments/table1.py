@@ -112,12 +112,13 @@ def main():
                     help="evaluation rules (docs/protocol.md); legacy regenerates the tables before 2026-12-15")
     ap.add_argument("--only", default=None, help="comma-separated row numbers (1-based) to run, default all")
     ap.add_argument("--surrogate-params", default=None, metavar="FILE",
-                    help="a knob file (`ttsjax calibrate`'s fitted_knobs.json): its surrogate knobs on every "
-                         "surrogate row, its detector knobs on every row; labels say so")
+                    help="a knob file (`ttsjax calibrate`'s fitted_knobs.json) or built-in knob set (handset, "
+                         "paper_single_pass) in place of the protocol's: its surrogate knobs on every surrogate "
+                         "row, its detector knobs on every row; labels name it")
     ap.add_argument("--out", default="results/table1")
     args = ap.parse_args()
-    fitted = K.read_knob_file(args.surrogate_params) if args.surrogate_params else {}
-    detector_knobs = {k: v for k, v in fitted.items() if k.startswith("detector.")}
+    knob_set = args.surrogate_params or protocol.knob_set(args.protocol)
+    protocol.default_knobs(args.protocol, spec=args.surrogate_params)   # a bad file fails before anything runs
     preset = protocol.protocol(args.protocol)
     methods = METHODS if args.only is None else [METHODS[int(i) - 1] for i in args.only.split(",")]
     out = Path(args.out)
@@ -134,15 +135,14 @@ def main():
         ev = EV.Evaluator(config)
         params = score_params(ev, method, safety).replace(
             **{k: jnp.float32(v) for k, v in preset["params"].items()})
-        applied = fitted if proposer == "surrogate" else detector_knobs
-        if applied:   # a fitted setting: the row's label names it (not the hand-set surrogate's row)
-            params = K.apply_knobs(params, applied)
-            label = f"{label} [fitted: {'surrogate + detector' if proposer == 'surrogate' else 'detector'}]"
+        applied = protocol.default_knobs(args.protocol, proposer == "surrogate", args.surrogate_params)
+        params = K.apply_knobs(params, applied)
+        if args.surrogate_params:   # not the protocol's knobs: the row's label names them
+            label = f"{label} [knobs: {args.surrogate_params}]"
         run_config = {"method": label, "protocol": args.protocol, "eval": dataclasses.asdict(config), "par": par,
                       "ser": ser, "episodes_per_split": args.episodes, "seed": args.seed,
-                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob)}
-        if applied:   # only then: the folders of the hand-set rows resume under the config they were made with
-            run_config["knobs"] = {"file": args.surrogate_params, "applied": applied}
+                      "detect_prob": float(params.detect_prob), "false_stop_prob": float(params.false_stop_prob),
+                      "knobs": {"set": knob_set, "applied": applied}}
         if len(method) > 8:
             run_config["score"] = {"weights": params.score.weights.tolist(), "alpha": float(params.score.alpha)}
         t0 = time.perf_counter()
@@ -167,7 +167,8 @@ def main():
                                                                       for v in PAPER[paper_row][s]]) + " |")
         for s in SPLITS:
             m = metrics.get(s, {})
-            table_csv.append({"method": label, "protocol": args.protocol, "split": s, **{k: m.get(k) for k in (
+            table_csv.append({"method": label, "protocol": args.protocol, "knobs": knob_set, "split": s,
+                              **{k: m.get(k) for k in (
                 "n", "NE", "SR", "OSR", "SPL", "collision", "tokens", "decisions")},
                 **{k: v for k, v in m.items() if k.startswith("cause_") and not k.endswith(("_ci", "_n"))},
                 **{f"{k}_lo": (m.get(f"{k}_ci") or [None, None])[0] for k in ("SR", "OSR", "SPL", "NE")},
@@ -184,7 +185,9 @@ def main():
                 f"{metrics.get(s, {}).get(c, float('nan')):.1f}" for s in SPLITS) for c in causes) + " |")
         md.append("")
     counts = ", ".join(f"{s} {sum(e.split == s for e in eps)}" for s in SPLITS)
-    md.insert(0, f"Protocol: **{args.protocol}** (docs/protocol.md); every row below ran under it.\n")
+    source = "--surrogate-params" if args.surrogate_params else "the protocol's default"
+    md.insert(0, f"Protocol: **{args.protocol}** (docs/protocol.md), knobs **{knob_set}** ({source}; "
+              "`ttsjax.evaluation.knobs`); every row below ran under them.\n")
     md.append(f"Episodes per method: {len(eps)} ({counts}); physics `{args.engine}`, {args.resolution}² depth "
               "views; intervals are bootstrap 95 % (1,000 resamples).")
     md.append("Wall time per method (2 CPU cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
@@ -197,7 +200,7 @@ def main():
     (out / "metrics.json").write_text(json.dumps({label: m for label, _, m in rows}, indent=1))
     (out / "config.json").write_text(json.dumps({"command": "python experiments/table1.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None),
-        "protocol": args.protocol, "protocol_settings": preset,
+        "protocol": args.protocol, "protocol_settings": preset, "knobs": knob_set,
         "methods": [dict(zip(("label", "paper_row", "proposer", "par", "ser", "safety", "assistant", "goal_mode",
                               "score"), m)) for m in methods],
         "timings_s": timings}, indent=1))

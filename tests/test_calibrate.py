@@ -22,7 +22,9 @@ from ttsjax.evaluation.options import RunOptions
 
 ROOT = Path(__file__).resolve().parents[1]
 # a tiny row, as the other evaluator tests (rigid, 8^2 views, 12 decisions of 3 s, 4 slots), on ci_ts
-SMALL = dict(episodes=8, resolution=8, max_decisions=12, decision_time=3.0, batch_size=4, engine="rigid")
+# base: the hand-set knobs (the known answers below were measured from them; a fit's default base is the protocol's)
+SMALL = dict(episodes=8, resolution=8, max_decisions=12, decision_time=3.0, batch_size=4, engine="rigid",
+             base="handset")
 SMALL_FLAGS = ["--split", "ci_ts", "--episodes", "8", "--par", "1", "--ser", "1", "--engine", "rigid",
                "--resolution", "8", "--max-decisions", "12", "--decision-time", "3", "--batch-size", "4", "--quiet"]
 KNOB = "surrogate.blind_bearing_noise"
@@ -201,8 +203,9 @@ def test_a_knob_file_sets_the_run_parameters_and_explicit_flags_win(tmp_path):
     assert float(p.detect_prob) == pytest.approx(0.2) and float(p.detector.px50) == 30.0   # explicit flags win
     assert float(p.false_stop_prob) == pytest.approx(0.5)
     rc = runspec.knob_file_record(_args(surrogate_params=str(path)))
-    assert rc == {"surrogate_params_file": str(path), "surrogate_params_knobs": K.read_knob_file(path)}
-    assert runspec.knob_file_record(_args()) == {}                               # a plain run's config.json as before
+    assert rc == {"surrogate_params_file": str(path), "surrogate_params_from": "--surrogate-params",
+                  "surrogate_params_knobs": K.read_knob_file(path)}
+    assert runspec.knob_file_record(_args())["surrogate_params_from"] == "protocol baseline"   # the protocol's set
     # TOML with the same tables
     (tmp_path / "k.toml").write_text('format = "ttsjax.knobs/1"\n[surrogate]\np_follow_hint = 0.5\n')
     assert K.read_knob_file(tmp_path / "k.toml") == {"surrogate.p_follow_hint": 0.5}

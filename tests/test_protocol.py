@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from ttsjax import cli
+from ttsjax.evaluation import knobs as K
 from ttsjax.evaluation import protocol, runspec, settings
 from ttsjax.evaluation.options import RunOptions
 
@@ -39,7 +40,8 @@ def test_stop_probabilities_and_detector_knobs_reach_the_parameters():
     assert (float(p.detect_prob), float(p.false_stop_prob)) == pytest.approx((0.6, 0.0))   # the legacy defaults
     ev = EV.Evaluator(runspec.eval_config(_args(), 4))
     p = runspec.eval_params(ev, _args(false_stop_prob=0.25, detector_param=["px50=24", "sim_power=1"]))
-    assert (float(p.detect_prob), float(p.false_stop_prob)) == pytest.approx((0.9, 0.25))
+    fitted = K.read_knob_file("paper_single_pass")                            # the baseline protocol's knob set
+    assert (float(p.detect_prob), float(p.false_stop_prob)) == pytest.approx((fitted["detector.detect_prob"], 0.25))
     assert (float(p.detector.px50), float(p.detector.sim_power), float(p.detector.px_scale)) == (24.0, 1.0, 0.5)
     knobs, problems = runspec.detector_knobs(_args(detector_param=["max_box_w=1.5", "px50=nan", "vis_power=-2"]))
     assert knobs == {} and len(problems) == 3
@@ -90,3 +92,50 @@ def test_a_configuration_names_the_preset_it_follows():
     assert protocol.name_of(settings.EvalConfig()) == "baseline"
     assert protocol.name_of(settings.EvalConfig(**protocol.PROTOCOLS["legacy"]["config"])) == "legacy"
     assert protocol.name_of(settings.EvalConfig(stuck=False)) == "custom"
+
+
+def test_each_protocol_applies_its_knob_set_and_a_knob_file_replaces_it():
+    """baseline: the shipped fit to the paper's single pass; legacy and `--surrogate-params handset`: the built-in
+    field defaults; another proposer keeps only the detector's knobs; a named file replaces the whole set."""
+    from ttsjax.evaluation import loop as EV
+
+    ev = EV.Evaluator(runspec.eval_config(_args(), 4))
+    builtin = K.knobs_of(ev.default_params(1, 1))
+    fitted = K.read_knob_file("paper_single_pass")
+    assert {k.split(".")[0] for k in fitted} == {"surrogate", "detector"} and len(fitted) >= 7
+    got = K.knobs_of(runspec.eval_params(ev, _args()))
+    for name, value in builtin.items():
+        assert got[name] == pytest.approx(fitted.get(name, value), rel=1e-6), name
+    assert any(abs(builtin[k] - v) > 1e-3 for k, v in fitted.items())              # the set changes something
+    assert K.knobs_of(runspec.eval_params(ev, _args(surrogate_params="handset"))) == builtin
+    legacy_args = _args(protocol="legacy")
+    legacy = K.knobs_of(runspec.eval_params(EV.Evaluator(runspec.eval_config(legacy_args, 4)), legacy_args))
+    assert legacy == {**builtin, "detector.detect_prob": pytest.approx(0.6), "detector.false_stop_prob": 0.0}
+    fixed_args = _args(proposer="fixed")
+    fixed_ev = EV.Evaluator(runspec.eval_config(fixed_args, 4))
+    fixed = runspec.eval_params(fixed_ev, fixed_args)
+    assert K.get_knob(fixed, "detector.px50") == pytest.approx(fitted["detector.px50"])
+    assert runspec.knob_file(fixed_args) == ({k: v for k, v in fitted.items() if k.startswith("detector.")}, [])
+    rec = runspec.knob_file_record(_args())
+    assert rec["surrogate_params_file"] == "paper_single_pass" and rec["surrogate_params_from"] == "protocol baseline"
+    from ttsjax.calibrate import fit, targets
+
+    assert fit.Setup(targets=targets.load_targets(), dims=[]).base == "paper_single_pass"   # a fit starts there
+    assert fit.Setup(targets=targets.load_targets(), dims=[], protocol="legacy").base == "handset"
+
+
+def test_the_shipped_fit_is_the_committed_calibration():
+    """The built-in set is a copy of the calibration's fitted_knobs.json (results/calibration/README.md)."""
+    from pathlib import Path
+
+    committed = Path(__file__).resolve().parents[1] / "results/calibration/paper_single_pass_128/fitted_knobs.json"
+    assert K.read_knob_file("paper_single_pass") == K.read_knob_file(committed)
+    assert K.read_knob_file("handset") == {}
+
+
+def test_an_unknown_knob_set_names_the_built_in_ones(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(["run", "--surrogate-params", "paper_single", "--episodes", "1", "--out", str(out), "--quiet"]) == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("ttsjax: error: --surrogate-params") and "handset, paper_single_pass" in line, line
+    assert not out.exists()

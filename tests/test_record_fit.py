@@ -199,3 +199,8 @@ def test_recipe_small(tmp_path):
     episodes make the bootstrap over episodes itself unreliable: 4 clusters understate the sampling error.)"""
     report, sent = _recipe(tmp_path, "ci_ts", 8, 10, 30)
     _check(report, sent, ["blind_bearing_noise", "p_follow_hint", "p_avoid"], loosen=2.0)
+    # the detector the recorded run flew with goes into the knob file: the stand-in meets the same detector
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    detector = json.loads((tmp_path / "run" / "record_fit" / "fitted_knobs.json").read_text())["detector"]
+    assert detector["detect_prob"] == pytest.approx(config["detect_prob"]) and len(detector) >= 3
+    assert detector["px50"] == pytest.approx(config["detector_params"]["px50"])

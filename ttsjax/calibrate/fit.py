@@ -70,11 +70,18 @@ class Setup:
     par: int = 1
     ser: int = 1
     batch_size: int = 256
-    base: str | None = None             # a knob file the fit starts from (and keeps for the knobs it does not fit)
+    base: str | None = None             # the knob file or built-in set the fit starts from (and keeps for the knobs
+    #                                     it does not fit); None: the protocol's ("paper_single_pass" under baseline)
     checks: bool = False
     tail: str = "full"
     max_decisions: int = 200
     decision_time: float = 5.0
+
+    def __post_init__(self):
+        if self.base is None:
+            from ttsjax.evaluation import protocol
+
+            self.base = protocol.knob_set(self.protocol)
 
     def run_args(self, **over) -> argparse.Namespace:
         """The `ttsjax run` options of the simulated row (what `runspec` builds the config and params from)."""
@@ -466,7 +473,7 @@ def run_checks(setup: Setup, sim: Simulator, final: dict) -> dict:
     rows = {}
     for check in setup.targets.checks:
         args = setup.run_args(proposer=check.proposer, assistant=check.assistant, par=1, ser=1,
-                              surrogate_params=None)
+                              surrogate_params="handset")     # the detector knobs below are the base's and fit's
         config = runspec.eval_config(args, len(sim.episodes))
         ev = EV.Evaluator(config)
         params = K.apply_knobs(runspec.eval_params(ev, args), detector)

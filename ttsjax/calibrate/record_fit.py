@@ -525,6 +525,7 @@ def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, lo
         knobs["surrogate.vlm_px"] = float(run["record"].header.get("image_size", 256))
     if notice:
         knobs["surrogate.notice_factor"] = proposers.SurrogateParams().notice_factor
+    knobs.update(run_detector_knobs(run["config"]))
     knob_lib.write_knob_file(out / "fitted_knobs.json", knobs,
                              fit={"source": "ttsjax calibrate --from-record", "run": str(run_dir),
                                   "record": run["record_path"]})
@@ -533,6 +534,16 @@ def fit_record(run_dir, out_dir=None, *, bootstrap: int = 200, seed: int = 0, lo
     atomic_write_text(out / "record_fit.md", markdown(report))
     report["out"] = str(out)
     return report
+
+
+def run_detector_knobs(config: dict) -> dict[str, float]:
+    """The stop detector's knobs the recorded run flew with (its config.json), so that the surrogate standing in
+    for the VLM meets the same detector (a knob file replaces the protocol's knob set: docs/protocol.md)."""
+    out = {f"detector.{k}": float(config[k]) for k in knob_lib.STOP_FIELDS if config.get(k) is not None}
+    ranges = knob_lib.knob_ranges()
+    out.update({f"detector.{k}": float(v) for k, v in (config.get("detector_params") or {}).items()
+                if f"detector.{k}" in ranges})
+    return out
 
 
 def _clip(name: str, value: float) -> float:

@@ -36,6 +36,9 @@ from ttsjax.calibrate import space as SP
 from ttsjax.evaluation import knobs as K
 from ttsjax.evaluation.options import SettingsError
 
+# the knob set the studies are centred on (knobs a setting does not set keep its values): the hand-set knobs, as
+# when the committed ensembles and sensitivity were made (the baseline protocol's default before 2026-12-22)
+STUDY_BASE = "handset"
 RATE_METRICS = ("SR", "OSR", "SPL")        # in %, binomial sampling error (SPL: conservative, Bhatia-Davis)
 Z95 = 1.96
 

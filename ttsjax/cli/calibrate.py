@@ -30,7 +30,8 @@ def add_calibrate_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed of the episodes and of the optimiser")
     p.add_argument("--sigma0", type=float, default=0.25, help="initial CMA step size in unit-cube coordinates")
     p.add_argument("--base", default=None, metavar="FILE",
-                   help="a knob file to start from (its knobs the fit does not fit are kept)")
+                   help="a knob file or built-in knob set to start from (its knobs the fit does not fit are kept); "
+                        "default the protocol's (paper_single_pass under baseline), handset for the built-in values")
     p.add_argument("--checks", action="store_true",
                    help="after the fit, fly the targets file's check rows (Fixed Action, Random) with the fitted "
                         "detector knobs")

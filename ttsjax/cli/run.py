@@ -29,9 +29,11 @@ def add_run_parser(sub) -> argparse.ArgumentParser:
                    help="a knob of the baseline stop detector (repeatable): px50, px_scale, vis_power, sim_power, "
                         "resolution, max_box_w, max_box_h (docs/protocol.md)")
     p.add_argument("--surrogate-params", default=None, metavar="FILE",
-                   help="a knob file (the fitted_knobs.json `ttsjax calibrate` writes, docs/calibrate.md): its "
-                        "surrogate and detector knobs replace the defaults; --detect-prob, --false-stop-prob and "
-                        "--detector-param given explicitly win over it")
+                   help="a knob file (the fitted_knobs.json `ttsjax calibrate` writes, docs/calibrate.md) or a "
+                        "built-in knob set (paper_single_pass: the baseline protocol's; handset: the built-in "
+                        "values) in place of the protocol's: its surrogate and detector knobs replace the "
+                        "built-in values; --detect-prob, --false-stop-prob and --detector-param given explicitly "
+                        "win over it")
     add_vlm_arguments(p)
     add_ray_arguments(p, "episodes per task (default: the episodes over the cluster's task slots, at most "
                          "--batch-size)")

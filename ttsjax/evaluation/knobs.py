@@ -13,9 +13,15 @@ The knob file (JSON, or TOML with the same tables):
      "detector": {"detect_prob": 0.8, "px50": 20.0},  # DetectorParams fields, detect_prob, false_stop_prob
      ...}                                             # any other top-level key (e.g. "fit") is read as a note
 
-Knobs the file does not name keep the run's values. An unknown name, a value that is not a finite number or is
-out of its range, an unknown section and a missing or different "format" are `KnobFileError`s (a user error: one
-`ttsjax: error: ...` line), found before anything runs.
+Knobs the file does not name keep their built-in values (a file replaces the protocol's knob set,
+`ttsjax.evaluation.protocol`). Built-in knob sets are named instead of a path (`builtin_knob_sets`, shipped in
+ttsjax/evaluation/data/knobs/): "paper_single_pass", the baseline protocol's default (fitted to the paper's single
+pass, results/calibration/README.md), and "handset" (no knob changed: the built-in field defaults, the baseline
+protocol's default before 2026-12-22). A path that exists wins over a name.
+
+An unknown name, a value that is not a finite number or is out of its range, an unknown section and a missing
+or different "format" are `KnobFileError`s (a user error: one `ttsjax: error: ...` line), found before anything
+runs.
 """
 
 from __future__ import annotations
@@ -33,6 +39,20 @@ SECTIONS = ("surrogate", "detector")
 STOP_FIELDS = ("detect_prob", "false_stop_prob")
 # keys a knob file may carry besides the sections: read as notes, never applied
 NOTE_KEYS = ("format", "fit", "description", "notes", "source")
+BUILTIN_DIR = Path(__file__).resolve().parent / "data" / "knobs"
+
+
+def builtin_knob_sets() -> dict[str, Path]:
+    """{name: path} of the shipped knob files (`--surrogate-params NAME`)."""
+    return {p.stem: p for p in sorted(BUILTIN_DIR.glob("*.json"))}
+
+
+def knob_path(spec) -> Path:
+    """The file a `--surrogate-params` value names: an existing path, else a built-in knob set's file."""
+    path = Path(spec)
+    if not path.exists() and str(spec) in builtin_knob_sets():
+        return builtin_knob_sets()[str(spec)]
+    return path
 
 
 class KnobFileError(SettingsError):
@@ -140,12 +160,14 @@ def parse_knob_document(doc, where: str = "knob file") -> dict[str, float]:
 
 
 def read_knob_file(path) -> dict[str, float]:
-    """{name: value} of a knob file (.json, or .toml); KnobFileError for anything that cannot be applied."""
-    path = Path(path)
+    """{name: value} of a knob file (.json, or .toml) or built-in knob set (`knob_path`); KnobFileError for
+    anything that cannot be applied."""
+    path = knob_path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise KnobFileError(f"knob file {str(path)!r} does not exist") from None
+        raise KnobFileError(f"knob file {str(path)!r} does not exist (built-in knob sets: "
+                            f"{', '.join(builtin_knob_sets())})") from None
     except (OSError, UnicodeDecodeError) as e:
         raise KnobFileError(f"cannot read knob file {str(path)!r} ({getattr(e, 'strerror', None) or e})") from None
     try:

@@ -111,32 +111,38 @@ def detector_knobs(args) -> tuple[dict, list[str]]:
 
 
 def knob_file(args) -> tuple[dict, list[str]]:
-    """({knob name: value}, problems) of `args.surrogate_params` (`--surrogate-params FILE`, the knob file
-    `ttsjax calibrate` writes; `ttsjax.evaluation.knobs`): {} when no file is given. Problems: the file's
-    (unreadable, an unknown knob, a value out of range) and combinations no run can make (surrogate knobs with
-    another proposer or a real VLM, knobs `--reflection neutral` or `noop` sets)."""
+    """({knob name: value}, problems) of the knob set a run applies (`ttsjax.evaluation.knobs`): the file or
+    built-in set of `args.surrogate_params` (`--surrogate-params`, e.g. the fitted_knobs.json that `ttsjax
+    calibrate` writes), else its protocol's ("paper_single_pass" under baseline). Problems: the file's
+    (unreadable, an unknown knob, a value out of range) and combinations no run can make with a named file
+    (surrogate knobs with another proposer or a real VLM, knobs `--reflection neutral` or `noop` sets); the
+    protocol's own set gives such a run its detector knobs only, and the reflection regime wins over it."""
     from ttsjax.evaluation import knobs as K
+    from ttsjax.evaluation import protocol
+    from ttsjax.policy import proposers as P
 
     path = getattr(args, "surrogate_params", None)
+    surrogate_run = getattr(args, "proposer", "surrogate") == "surrogate" and not getattr(args, "vlm", None)
+    regime = P.REFLECTION_REGIMES.get(getattr(args, "reflection", "helps"), {})
     if not path:
-        return {}, []
+        try:
+            values = protocol.default_knobs(getattr(args, "protocol", protocol.DEFAULT_PROTOCOL), surrogate_run)
+        except (K.KnobFileError, ValueError) as e:
+            return {}, [f"--protocol: {e}"]
+        return {k: v for k, v in values.items() if k.split(".", 1)[1] not in regime}, []
     try:
         values = K.read_knob_file(path)
     except K.KnobFileError as e:
         return {}, [f"--surrogate-params: {e}"]
     problems = []
     surrogate = sorted(k for k in values if k.startswith("surrogate."))
-    if surrogate and (getattr(args, "proposer", "surrogate") != "surrogate" or getattr(args, "vlm", None)):
+    if surrogate and not surrogate_run:
         problems.append(f"--surrogate-params {path}: sets {surrogate[0]}, a knob of the surrogate VLM; it needs "
                         "--proposer surrogate and no --vlm")
-    regime = getattr(args, "reflection", "helps")
-    if regime != "helps":
-        from ttsjax.policy import proposers as P
-
-        clash = [k for k in surrogate if k.split(".", 1)[1] in P.REFLECTION_REGIMES.get(regime, {})]
-        if clash:
-            problems.append(f"--surrogate-params {path}: sets {', '.join(clash)}, which --reflection {regime} "
-                            "sets too (use one or the other)")
+    clash = [k for k in surrogate if k.split(".", 1)[1] in regime]
+    if clash:
+        problems.append(f"--surrogate-params {path}: sets {', '.join(clash)}, which --reflection "
+                        f"{args.reflection} sets too (use one or the other)")
     return values, problems
 
 
@@ -164,9 +170,10 @@ def value_problems(args, cli_names: bool = True) -> list[str]:
 
 def eval_params(ev, args):
     """The traced `EvalParams` of the options for evaluator `ev` (reflection regime, score, speed, detector;
-    `args.surrogate` {field: value} and `args.detect_prob` when a sweep sets them). A knob file
-    (`--surrogate-params`) sets its knobs over the defaults and the reflection regime; an explicitly set
-    `--detect-prob`, `--false-stop-prob` or `--detector-param` (or a sweep's surrogate.<field>) wins over it."""
+    `args.surrogate` {field: value} and `args.detect_prob` when a sweep sets them). The run's knob set
+    (`knob_file`: `--surrogate-params`, else the protocol's) sets its knobs over the built-in defaults and the
+    reflection regime; an explicitly set `--detect-prob`, `--false-stop-prob` or `--detector-param` (or a
+    sweep's surrogate.<field>) wins over it."""
     import jax.numpy as jnp
 
     from ttsjax.evaluation import knobs as K
@@ -265,13 +272,17 @@ def resume_problems(out, config: dict) -> list[str]:
 
 
 def knob_file_record(args) -> dict:
-    """config.json's record of a knob file: {} without one (so a run's config.json is as before), else
-    {"surrogate_params_file": its path, "surrogate_params_knobs": the knobs it set} (the resolved values of
-    every knob are in "proposer_params", "detector_params", "detect_prob" and "false_stop_prob")."""
+    """config.json's record of the knob set a run applied: {"surrogate_params_file": the file or built-in set,
+    "surrogate_params_from": "--surrogate-params" or "protocol <name>", "surrogate_params_knobs": the knobs it
+    set} (the resolved values of every knob are in "proposer_params", "detector_params", "detect_prob" and
+    "false_stop_prob")."""
+    from ttsjax.evaluation import protocol
+
     path = getattr(args, "surrogate_params", None)
-    if not path:
-        return {}
-    return {"surrogate_params_file": str(path), "surrogate_params_knobs": knob_file(args)[0]}
+    name = getattr(args, "protocol", protocol.DEFAULT_PROTOCOL)
+    return {"surrogate_params_file": str(path) if path else protocol.knob_set(name),
+            "surrogate_params_from": "--surrogate-params" if path else f"protocol {name}",
+            "surrogate_params_knobs": knob_file(args)[0]}
 
 
 def close_host(host, out) -> None:
