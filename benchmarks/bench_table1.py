@@ -6,6 +6,10 @@ Par 3, Ser 2 with the surrogate VLM and five 32^2 depth views; wall time, time t
     python benchmarks/bench_table1.py --engine rigid      # the single-rigid-body option, for comparison
     python benchmarks/bench_table1.py --episodes 64       # a quick look (first 64 of each split)
     python benchmarks/bench_table1.py --tail full         # the baseline loop's tail (batch_size slots to the end)
+    python benchmarks/bench_table1.py --knobs handset     # the hand-set knobs (the default before 2026-12-22)
+
+The knobs are the baseline protocol's knob set (`--knobs protocol`, what `ttsjax run` applies: the fit to the
+paper's single pass) or a named set or knob file; a checkout without knob sets runs its built-in values.
 
 The persistent compilation cache is used as `ttsjax run` uses it (cli.common.setup_jax): a second run reports
 the warm-cache first decision. `--tail` is ignored by a checkout without that option, so the same script
@@ -37,6 +41,15 @@ except ImportError:
     protocol_name = lambda config: None  # noqa: E731
 
 
+def knob_values(spec: str):
+    """{knob: value} of `--knobs` (None in a checkout without knob sets: its built-in values run)."""
+    try:
+        from ttsjax.evaluation import protocol
+        return protocol.default_knobs("baseline", spec=None if spec == "protocol" else spec)
+    except (ImportError, AttributeError):
+        return None
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--engine", default="mjx")
@@ -47,6 +60,8 @@ def main():
     ap.add_argument("--episodes", type=int, default=None, help="first N of each split (default: all)")
     ap.add_argument("--depth-backend", default="jax")
     ap.add_argument("--tail", default="shrink", help="full or shrink (EvalConfig.tail)")
+    ap.add_argument("--knobs", default="protocol", help="protocol (the baseline protocol's knob set), handset, or "
+                                                          "a knob file")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     setup_jax()
@@ -70,9 +85,14 @@ def main():
 
     t0 = time.perf_counter()
     ev = EV.Evaluator(config)
+    knobs = knob_values(args.knobs)
+    params = None
+    if knobs:
+        from ttsjax.evaluation import knobs as K
+        params = K.apply_knobs(ev.default_params(args.par, args.ser), knobs)
     with tempfile.TemporaryDirectory() as tmp:
-        records, metrics, timing = EV.evaluate(eps, config, par=args.par, ser=args.ser, out_dir=Path(tmp) / "run",
-                                               progress=progress, evaluator=ev)
+        records, metrics, timing = EV.evaluate(eps, config, params, par=args.par, ser=args.ser,
+                                               out_dir=Path(tmp) / "run", progress=progress, evaluator=ev)
     wall = time.perf_counter() - t0
     episode_decisions = sum(r.decisions for r in records)
     steady = decisions["t"][-1] - decisions["t"][0] if len(decisions["t"]) > 1 else float("nan")
@@ -80,7 +100,7 @@ def main():
         "command": "python benchmarks/bench_table1.py " + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out"),
         "episodes": len(eps), "splits": {s: sum(e.split == s for e in eps) for s in splits},
-        "protocol": protocol_name(config),
+        "protocol": protocol_name(config), "knobs": knobs,
         "config": {"engine": args.engine, "resolution": args.resolution, "batch_size": args.batch_size,
                    "par": args.par, "ser": args.ser, "depth_backend": args.depth_backend,
                    "tail": args.tail if has_tail else None,
