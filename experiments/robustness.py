@@ -9,7 +9,7 @@ all consistent with the single-pass evidence (docs/robustness.md; the library is
    --fit-splits) is met within --tolerance-scale x sqrt(tolerance^2 + (1.96 x the simulated value's standard
    error)^2).
    Screening stops once --settings settings are kept.
-2. Every setting (and the default knobs, as the reference) flies every conclusion's arms on the first --episodes of
+2. Every setting (and the reference knobs: the hand-set set, `robust.STUDY_BASE`, or --calibration's start) flies every conclusion's arms on the first --episodes of
    --split with common random numbers, a chunk of settings at a time: per static group of arms one `run_many`.
 3. Writes --out (default results/robustness/<name>/): config.json (the exact command and plan), screen/ and
    effects/ (one JSON per chunk, written whole: a killed run continues where it stopped when rerun), ensemble.json,
@@ -256,7 +256,7 @@ def figure(path: Path, eff: dict, rows: list[dict], reference: dict) -> None:
     ax.axvline(0, color="grey", lw=1)
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([f"{r['label']}  ({100 * r['holds']:.0f} %)" for r in rows[::-1]], fontsize=8)
-    ax.set_xlabel("B - A, SR points. dots: settings; bar: 5-95 %; |: median; red: default knobs", fontsize=9)
+    ax.set_xlabel("B - A, SR points. dots: settings; bar: 5-95 %; |: median; red: reference knobs", fontsize=9)
     ax.set_title("How robust is each conclusion (claimed sign holds in the % given)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

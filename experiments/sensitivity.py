@@ -164,7 +164,7 @@ def markdown(rows, dims, command, episodes, split, protocol) -> str:
     default = rows[0]["effects"]
     lines = [f"# Sensitivity, one knob at a time ({episodes} {split} episodes, {protocol} protocol; SR points, B - A, "
              "paired bootstrap 95 %)", "",
-             "| conclusion | default knobs | knob | low | effect at low | high | effect at high |",
+             "| conclusion | hand-set knobs | knob | low | effect at low | high | effect at high |",
              "|---|---|---|---|---|---|---|"]
     for c, knob, lo_label, lo, hi_label, hi in table_rows(rows, dims):
         lines.append(f"| {c.label} | {_fmt(default[c.name])} | {knob} | {lo_label} | {_fmt(lo)} | {hi_label} | "
@@ -202,7 +202,7 @@ def tornado(path: Path, rows, dims) -> None:
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     fig.suptitle("One knob at a time: effect (SR points) at the low (blue) and high (orange) end, thin lines: "
-                 "paired 95 % intervals; black: default knobs", fontsize=9)
+                 "paired 95 % intervals; black: hand-set knobs", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -256,7 +256,7 @@ def summary_markdown(rows: list[dict], reference: dict | None = None) -> str:
     `reference` {conclusion: (effect, lo, hi)}: the hand-set default's effect and paired interval."""
     head = ("| conclusion (B - A, SR points) | claimed sign | sign holds | median | 5-95 % range | CI excludes 0 | "
             "ensemble mean [95 %] | spread net of noise (sd) |")
-    lines = [head + (" default knobs [95 %] |" if reference else ""),
+    lines = [head + (" reference knobs [95 %] |" if reference else ""),
              "|---|---|---|---|---|---|---|---|" + ("---|" if reference else "")]
     for r in rows:
         pooled = r.get("pooled")
