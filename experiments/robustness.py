@@ -9,8 +9,9 @@ all consistent with the single-pass evidence (docs/robustness.md; the library is
    --fit-splits) is met within --tolerance-scale x sqrt(tolerance^2 + (1.96 x the simulated value's standard
    error)^2).
    Screening stops once --settings settings are kept.
-2. Every setting (and the reference knobs: the hand-set set, `robust.STUDY_BASE`, or --calibration's start) flies every conclusion's arms on the first --episodes of
-   --split with common random numbers, a chunk of settings at a time: per static group of arms one `run_many`.
+2. Every setting (and the reference knobs: the hand-set set, `robust.STUDY_BASE`, or --calibration's start) flies
+   every conclusion's arms on the first --episodes of --split with common random numbers, a chunk of settings at a
+   time: per static group of arms one `run_many`.
 3. Writes --out (default results/robustness/<name>/): config.json (the exact command and plan), screen/ and
    effects/ (one JSON per chunk, written whole: a killed run continues where it stopped when rerun), ensemble.json,
    per_setting.json (each setting's knobs and every conclusion's effect with its paired bootstrap interval),
