@@ -10,9 +10,18 @@ import pytest
 
 from ttsjax import cli
 from ttsjax import sweep as S
+from ttsjax.evaluation import knobs as K
 from ttsjax.evaluation import loop as EV
+from ttsjax.evaluation import protocol
 from ttsjax.evaluation import results as R
 from ttsjax.world import episodes
+
+
+def protocol_params(ev, par, ser, name=protocol.DEFAULT_PROTOCOL):
+    """What `ttsjax run` flies without knob options: the built-in parameters with its protocol's knob set over
+    them (`protocol.default_knobs`; the baseline's fit to the paper's single pass)."""
+    return K.apply_knobs(ev.default_params(par, ser), protocol.default_knobs(name))
+
 
 FIXED = """[fixed]
 split = "ci_ts"
@@ -195,7 +204,7 @@ def test_per_configuration_folders_equal_plain_runs_and_the_summary(full):
         cfg = EV.EvalConfig(p_max=2, s_max=2, safety=c.settings["safety"], engine="rigid", resolution=8,
                             max_decisions=12, decision_time=3.0, batch_size=4)
         ev = refs.setdefault(cfg, EV.Evaluator(cfg))
-        params = ev.default_params(c.settings["par"], 2)
+        params = protocol_params(ev, c.settings["par"], 2)
         params = params.replace(score=params.score.replace(alpha=jnp.float32(c.settings["alpha"])))
         _, ref, _ = EV.evaluate(eps, cfg, params, evaluator=ev)
         got = json.loads((out / c.name / "metrics.json").read_text())

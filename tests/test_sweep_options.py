@@ -11,11 +11,12 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from test_sweep import FIXED as SWEEP_FIXED
+from test_sweep import protocol_params
 
 from ttsjax import cli
 from ttsjax import sweep as S
 from ttsjax.evaluation import loop as EV
-from ttsjax.evaluation import runspec
+from ttsjax.evaluation import protocol, runspec
 from ttsjax.policy import proposers as P
 from ttsjax.world import episodes
 
@@ -50,7 +51,7 @@ def test_reflection_and_surrogate_knobs_equal_hand_set_parameters_and_act(tmp_pa
     # the knob only the include sets is stated, at its default, by the other configurations
     assert [c.settings["surrogate.step_median"] for c in configs] == [P.SurrogateParams().step_median, 8.0, 3.0]
     ev = EV.Evaluator(CONFIG)
-    base = ev.default_params(2, 2)
+    base = protocol_params(ev, 2, 2)
     by_hand = {
         names[0]: base,
         names[1]: base.replace(proposer=base.proposer.replace(
@@ -123,6 +124,24 @@ def test_a_host_vlm_group_runs_alone_against_the_server_and_equals_its_run(tmp_p
     assert json.loads((result["out"] / host_name / "metrics.json").read_text())["vlm"]["calls"] > 0
 
 
+def test_a_knob_set_by_some_configurations_is_stated_in_the_others_at_their_protocols_value(tmp_path):
+    """The configurations that do not set a knob fly their protocol's knob set (as `ttsjax run` does), and state
+    its value: the baseline's fit where the set has the knob, the built-in default where not; under legacy the
+    built-in values."""
+    grid = tmp_path / "grid.toml"
+    grid.write_text(FIXED + '\n[grid]\nprotocol = ["baseline", "legacy"]\n\n[[include]]\n'
+                    '"surrogate.p_follow_hint" = 0.9\n"surrogate.step_median" = 3.0\n')
+    configs = S.load_sweep(grid).configs
+    fitted = protocol.default_knobs("baseline")
+    assert fitted["surrogate.p_follow_hint"] != P.SurrogateParams().p_follow_hint   # the test tells them apart
+    assert "surrogate.step_median" not in fitted
+    assert [(c.settings["protocol"], c.settings["surrogate.p_follow_hint"], c.settings["surrogate.step_median"])
+            for c in configs] == [
+        ("baseline", fitted["surrogate.p_follow_hint"], P.SurrogateParams().step_median),
+        ("legacy", P.SurrogateParams().p_follow_hint, P.SurrogateParams().step_median),
+        ("baseline", 0.9, 3.0)]
+
+
 def _target_ahead(ep, distance=10.0):
     """The episode with its target moved onto the ground `distance` m ahead of the start (in the front view)."""
     ahead = np.array([math.cos(ep.start_yaw), math.sin(ep.start_yaw)])
@@ -142,13 +161,15 @@ def test_detector_knobs_reach_each_slot_and_act(tmp_path, monkeypatch):
     evaluators = {}
     result = S.run_sweep(grid, tmp_path / "out", evaluators=evaluators)
     configs = result["sweep"].configs
-    assert [c.settings["detector.px50"] for c in configs] == [16.0, 1.0e6, 16.0]
-    # the knob only the include sets is stated, at its default, by the other configurations
+    # a knob a configuration does not set is stated at the value it flies: the protocol's set's (px50, fitted),
+    # else the field's default (max_box_w)
+    px50 = protocol.default_knobs("baseline")["detector.px50"]
+    assert [c.settings["detector.px50"] for c in configs] == [16.0, 1.0e6, px50]
     assert [c.settings["detector.max_box_w"] for c in configs] == [0.6, 0.6, 0.5]
     assert [g["configurations"] for g in result["groups"]] == [[c.name for c in configs]]   # one run_many call
     (ev,) = evaluators.values()
     eps = episodes.load_split("ci_ts")[:4]
-    base = ev.default_params(2, 2)
+    base = protocol_params(ev, 2, 2)
     for c in configs:
         folder = result["out"] / c.name
         stored = json.loads((folder / "config.json").read_text())

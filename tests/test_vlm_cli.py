@@ -92,6 +92,7 @@ def test_kill_9_mid_run_then_resume_replay_and_counts(tmp_path, capsys):
     import threading
     import time
 
+    from ttsjax.evaluation import results
     from ttsjax.policy.vlm import store, tally
 
     released = threading.Event()
@@ -116,6 +117,13 @@ def test_kill_9_mid_run_then_resume_replay_and_counts(tmp_path, capsys):
                 time.sleep(0.1)
             assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
             assert len(server.requests) > 20
+            # the run now waits on request 21, so the first two episodes (requests 1-18 at most) are done, but
+            # their commits (episodes parts, written in the background) may still be on their way: kill once
+            # they have landed
+            for _ in range(600):  # 60 s at most
+                if len(results.committed_ids(out)) >= 2 or proc.poll() is not None:
+                    break
+                time.sleep(0.1)
             proc.send_signal(signal.SIGKILL)
             proc.wait(60)
         finally:
@@ -124,7 +132,8 @@ def test_kill_9_mid_run_then_resume_replay_and_counts(tmp_path, capsys):
             released.set()
         killed = store.read_record(record)
         assert not killed.clean and killed.call_lines  # a member without its end marker
-        assert pq.read_table(out / "episodes.parquet").num_rows == 2  # the first batch was committed
+        committed = results.committed_ids(out)
+        assert 2 <= len(committed) < 4, committed  # the first two committed, not every episode
 
         rc = cli.main(live + ["--resume"])
         assert rc == 0, capsys.readouterr().err

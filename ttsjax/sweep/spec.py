@@ -90,8 +90,21 @@ def knob_ranges(family: str) -> dict[str, dict]:
     return KNOB_FAMILIES[family][1]()
 
 
-def knob_default(key: str) -> float:
-    """The `SurrogateParams` / `DetectorParams` default of a `surrogate.<field>` / `detector.<field>` key."""
+def knob_default(key: str, protocol_name: str | None = None) -> float:
+    """The value a run takes for a `surrogate.<field>` / `detector.<field>` key it does not set: its protocol's
+    knob set's (`protocol.default_knobs`, e.g. the baseline's fit to the paper's single pass), else the
+    `SurrogateParams` / `DetectorParams` default. An unknown protocol: the dataclass default (the value checks
+    report the protocol)."""
+    if protocol_name is not None:
+        from ttsjax.evaluation import knobs as K
+        from ttsjax.evaluation import protocol
+
+        try:
+            values = protocol.default_knobs(protocol_name)
+        except (K.KnobFileError, ValueError, KeyError):
+            values = {}
+        if key in values:
+            return float(values[key])
     if knob_family(key) == "detector":
         from ttsjax.sim.detector import DetectorParams
 
@@ -484,15 +497,20 @@ def expand(raw: dict, source=None, max_configurations: int = MAX_CONFIGURATIONS
     varied = list(grid)
     for inc in includes:
         varied += [k for k in inc if k not in varied]
-    # a surrogate or detector knob set only by some configurations takes its default in the others, so that
-    # every configuration states its value (summary columns, duplicate detection)
-    base.update({k: knob_default(k) for k in varied if knob_family(k) and k not in base})
+    # a surrogate or detector knob set only by some configurations takes, in the others, the value their run
+    # flies (their protocol's knob set's, else the built-in default), so that every configuration states its
+    # value (summary columns, duplicate detection)
+    unset = [k for k in varied if knob_family(k) and k not in base]
+
+    def entry(settings: dict) -> dict:
+        return {**settings, **{k: knob_default(k, settings.get("protocol")) for k in unset if k not in settings}}
+
     entries: list[tuple[str, dict]] = []
     if grid or not includes:
         keys = list(grid)
         for combo in itertools.product(*(grid[k] for k in keys)):
-            entries.append(("grid", {**base, **dict(zip(keys, combo))}))
-    entries += [(f"include[{i}]", {**base, **inc}) for i, inc in enumerate(includes)]
+            entries.append(("grid", entry({**base, **dict(zip(keys, combo))})))
+    entries += [(f"include[{i}]", entry({**base, **inc})) for i, inc in enumerate(includes)]
     configs = []
     first: dict[str, int] = {}
     for index, (origin, settings) in enumerate(entries):
