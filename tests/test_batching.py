@@ -75,6 +75,26 @@ def test_a_staged_episode_is_env_load_without_the_slot(env, eps):
         assert same_tree(staged.replace(host_id=np.int32(slot)), jax.device_get(env.load(ep, slot, pads)))
 
 
+def test_the_staged_start_state_has_the_bits_of_the_eager_hover():
+    """Staging builds the episode on the host in NumPy, except its start state: `env._hover` (one jitted call)
+    must give every split's start poses the bits of `UAVState.hover`'s eager XLA ops. NumPy's float32 cos and
+    sin would not: they differ in the last bit for about one start yaw in five (checked here too, so that this
+    test still tells the two apart)."""
+    from ttsjax.evaluation import env as env_lib
+    from ttsjax.sim import flight
+
+    numpy_differs = 0
+    for split in ("ts", "uo", "um"):
+        for ep in episodes.load_split(split):
+            pos, yaw = np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)
+            eager = jax.device_get(flight.UAVState.hover(pos, yaw))
+            staged = env_lib._hover(pos, yaw)
+            assert isinstance(staged.qpos, np.ndarray) and same_tree(staged, eager), ep.episode_id
+            half = yaw / np.float32(2)
+            numpy_differs += np.cos(half) != eager.qpos[3] or np.sin(half) != eager.qpos[6]
+    assert numpy_differs > 100
+
+
 @pytest.mark.parametrize("seed", [0, 7, 2**31 + 5, 2**32 - 1])
 def test_jitted_init_equals_the_eager_init(env, eps, seed):
     pads = env.pads(eps)

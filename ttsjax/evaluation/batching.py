@@ -49,7 +49,7 @@ from typing import Callable, Sequence
 import jax
 import numpy as np
 
-from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_arrays
+from ttsjax.evaluation.env import Environment, EpisodeArrays, LoopState, StepLog, episode_host_arrays
 from ttsjax.evaluation.settings import TAIL_MODES, TERM_RUNNING
 from ttsjax.world import maps
 from ttsjax.world.episodes import Episode
@@ -90,7 +90,7 @@ def refill_bucket(n: int, cap: int) -> int:
 def stage_episode(env: Environment, ep: Episode, pads) -> EpisodeArrays:
     """`env.load(ep, slot, pads)` as NumPy arrays with host_id 0, without registering the scene."""
     config = dataclasses.replace(env.config, path_bucket=pads[1])
-    return jax.tree.map(np.asarray, episode_arrays(ep, 0, config, pads[0]))
+    return episode_host_arrays(ep, 0, config, pads[0])
 
 
 def register_scene(env: Environment, ep: Episode, slot: int) -> None:

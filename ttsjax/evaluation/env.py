@@ -153,8 +153,11 @@ class StepLog:
     stop: jax.Array
 
 
-def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
-    """Host -> device form of one episode."""
+def episode_host_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
+    """One episode's `EpisodeArrays` as NumPy arrays, each leaf of the dtype JAX gives it (float32, int32, bool):
+    what the batched loop stages on the host and scatters into slots. `episode_arrays` is the same on the
+    device. The start state is `flight.UAVState.hover` computed by XLA (`_hover`), so its quaternion has the
+    bits of the device computation (NumPy's float32 cos and sin differ from XLA's in the last bit)."""
     parts = [ep.target.geoms("target")] + [d.geoms("distractor") for d in ep.distractors]
     geoms = Geoms.concatenate(parts + [maps.episode_map(ep).geoms])
     owner = np.full(pad_geoms, -1, np.int32)        # -1: the map (and padding)
@@ -178,20 +181,42 @@ def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int
     p = assistant.level_reference(config.assistant, ep.reference_path)   # what the hint reads
     pmax = bucket_size(len(p), config.path_bucket)
     ref = np.concatenate([p, np.repeat(p[-1:], pmax - len(p), 0)]).astype(np.float32)
-    bearing = bearing_direction(ep)
-    return EpisodeArrays(
-        geoms=collision.to_device_geoms(geoms, pad_geoms), owner=jnp.asarray(owner),
-        target=jnp.asarray(ep.target_position, jnp.float32), distractors=jnp.asarray(dist),
-        distractor_valid=jnp.asarray(dvalid), ref_path=jnp.asarray(ref),
-        ref_valid=jnp.asarray(np.arange(pmax) < len(p)), bearing=jnp.asarray(bearing),
-        start=flight.UAVState.hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
-        host_id=jnp.int32(host_id), instruction=jnp.asarray(text.encode(ep.instruction)), real=jnp.bool_(True),
-        target_points=jnp.asarray(tpts), target_points_valid=jnp.asarray(tpv),
-        target_size=jnp.asarray(objects.object_size(ep.target.type), jnp.float32),
-        distractor_points=jnp.asarray(dpts), distractor_points_valid=jnp.asarray(dpv),
-        distractor_size=jnp.asarray(dsize), distractor_similarity=jnp.asarray(dsim),
-        target_unseen=jnp.bool_(objects.get_type(ep.target.type).split == "unseen"),
-        stream=jnp.int32(episode_stream(ep.episode_id)), map_unseen=jnp.bool_(maps.episode_map_unseen(ep)))
+    host = _host_array
+    return jax.tree.map(np.asarray, EpisodeArrays(   # numpy scalars -> 0-d arrays
+        geoms=collision.host_geoms(geoms, pad_geoms), owner=owner,
+        target=host(ep.target_position, np.float32), distractors=dist,
+        distractor_valid=dvalid, ref_path=ref,
+        ref_valid=np.arange(pmax) < len(p), bearing=host(bearing_direction(ep)),
+        start=_hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
+        host_id=np.int32(host_id), instruction=host(text.encode(ep.instruction)), real=np.bool_(True),
+        target_points=host(tpts), target_points_valid=host(tpv),
+        target_size=host(objects.object_size(ep.target.type), np.float32),
+        distractor_points=dpts, distractor_points_valid=dpv,
+        distractor_size=dsize, distractor_similarity=dsim,
+        target_unseen=np.bool_(objects.get_type(ep.target.type).split == "unseen"),
+        stream=np.int32(episode_stream(ep.episode_id)), map_unseen=np.bool_(maps.episode_map_unseen(ep))))
+
+
+def episode_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
+    """Host -> device form of one episode (`episode_host_arrays` on the device)."""
+    return jax.tree.map(jnp.asarray, episode_host_arrays(ep, host_id, config, pad_geoms))
+
+
+def _host_array(value, dtype=None) -> np.ndarray:
+    """`np.asarray(value, dtype)` in the dtype `jnp.asarray` would give it (64-bit types narrowed unless x64)."""
+    a = np.asarray(value, dtype)
+    return a.astype(jax.dtypes.canonicalize_dtype(a.dtype), copy=False)
+
+
+@jax.jit
+def _hover_jit(pos, yaw):
+    return flight.UAVState.hover(pos, yaw)
+
+
+def _hover(pos, yaw) -> flight.UAVState:
+    """`flight.UAVState.hover(pos, yaw)` by XLA, as NumPy arrays (one compiled call instead of nine eager ops;
+    bit-identical to the eager ops: tests/test_batching.py)."""
+    return jax.tree.map(np.asarray, _hover_jit(pos, yaw))
 
 
 def bearing_direction(ep: Episode) -> np.ndarray:

@@ -83,6 +83,11 @@ def to_device_geoms(geoms: scene_lib.Geoms, pad_to: int | None = None) -> Device
     return DeviceGeoms(**{k: jnp.asarray(v) for k, v in _to_numpy_rows(geoms, pad_to).items()})
 
 
+def host_geoms(geoms: scene_lib.Geoms, pad_to: int | None = None) -> DeviceGeoms:
+    """`to_device_geoms` with NumPy leaves (the same values and dtypes, still on the host)."""
+    return DeviceGeoms(**_to_numpy_rows(geoms, pad_to))
+
+
 def stack_device_geoms(geoms_list, pad_to: int | None = None) -> DeviceGeoms:
     """A batch of episodes' geoms -> `DeviceGeoms` with leading axis B, all padded to `pad_to`
     (default: the largest scene)."""

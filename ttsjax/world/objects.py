@@ -12,6 +12,7 @@ Geoms follow scene.py's size conventions; local part positions below are in the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -346,11 +347,13 @@ def _footprint_discs(parts: list[_Part]) -> list[tuple[float, float, float]]:
     return discs
 
 
+@functools.lru_cache(maxsize=None)
 def object_size(type_name: str) -> tuple[float, float]:
     """(width, height) in metres: width = the largest horizontal extent of the object (the diameter of its
     footprint, i.e. the largest distance between two points of it, the same for every yaw: for a car the
     diagonal of its body, 4.57 m), height = the top of the object above its base (`ObjectType.height`).
-    Exact for the catalogue's primitives: the largest of |c_i - c_j| + r_i + r_j over the footprint's discs."""
+    Exact for the catalogue's primitives: the largest of |c_i - c_j| + r_i + r_j over the footprint's discs.
+    Cached per type (the catalogue is fixed)."""
     obj = get_type(type_name)
     discs = _footprint_discs(SHAPES[_BUILDER[type_name]])
     width = max(math.hypot(a[0] - b[0], a[1] - b[1]) + a[2] + b[2] for a in discs for b in discs)
