@@ -17,14 +17,16 @@ baseline loop's order, so episodes end and are reported in the same order). Per 
   6. report progress; every `flush_every` finished items (and at the end) hand them to the consumer, which
      builds the records and hands a results part to the background writer (`PartWriter`).
 Nothing is read per slot from the device and no array is updated leaf by leaf: the device sees one refill
-and one step per decision. Staging is done in step 2, while the device is idle, on purpose: building an
-episode's arrays takes ~20 small eager JAX operations, which wait for the CPU client's threads while a step
-runs (measured 10-18 ms per episode during a B = 256 step against 2.5-3 ms idle, 2 cores).
+and one step per decision. Staging is done in step 2, while the device is idle, on purpose: an episode's
+arrays are built in NumPy but for one jitted call (its start state), and a JAX call waits for the CPU
+client's threads while a step runs (the ~20 eager operations staging took before: 10-18 ms per episode during
+a B = 256 step against 2.5-3 ms idle, 2 cores; in NumPy 1.1 ms idle).
 
-Staging: each episode is exactly `Environment.load`'s arrays (`episode_arrays`, padded to the run's pads)
-as NumPy, built once per episode position, with `host_id` 0 (the slot sets it: the MuJoCo depth backend's
-scene table is indexed by slot, and the episode's scene is registered there when it enters a slot), and
-dropped after the last item that uses it is loaded (a sweep's configurations share it). The code is generic
+Staging: each episode is exactly `Environment.load`'s arrays (`episode_host_arrays`, padded to the run's
+pads; `episode_arrays` is the same on the device), built once per episode position, with `host_id` 0 (the
+slot sets it: the MuJoCo depth backend's scene table is indexed by slot, and the episode's scene is
+registered there when it enters a slot), and dropped after the last item that uses it is loaded (a sweep's
+configurations share it). The code is generic
 over the fields of `EpisodeArrays` and `LoopState` (tree maps); it names only `host_id` and `real` (the slot
 protocol) and the state fields it does not fetch.
 
