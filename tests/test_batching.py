@@ -76,7 +76,7 @@ def test_a_staged_episode_is_env_load_without_the_slot(env, eps):
 
 
 def test_the_staged_start_state_has_the_bits_of_the_eager_hover():
-    """Staging builds the episode on the host in NumPy, except its start state: `env._hover` (one jitted call)
+    """Staging builds the episode on the host in NumPy, except its start state: `env.hover_host` (one jitted call)
     must give every split's start poses the bits of `UAVState.hover`'s eager XLA ops. NumPy's float32 cos and
     sin would not: they differ in the last bit for about one start yaw in five (checked here too, so that this
     test still tells the two apart)."""
@@ -88,7 +88,7 @@ def test_the_staged_start_state_has_the_bits_of_the_eager_hover():
         for ep in episodes.load_split(split):
             pos, yaw = np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)
             eager = jax.device_get(flight.UAVState.hover(pos, yaw))
-            staged = env_lib._hover(pos, yaw)
+            staged = env_lib.hover_host(pos, yaw)
             assert isinstance(staged.qpos, np.ndarray) and same_tree(staged, eager), ep.episode_id
             half = yaw / np.float32(2)
             numpy_differs += np.cos(half) != eager.qpos[3] or np.sin(half) != eager.qpos[6]

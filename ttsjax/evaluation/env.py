@@ -156,7 +156,7 @@ class StepLog:
 def episode_host_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms: int) -> EpisodeArrays:
     """One episode's `EpisodeArrays` as NumPy arrays, each leaf of the dtype JAX gives it (float32, int32, bool):
     what the batched loop stages on the host and scatters into slots. `episode_arrays` is the same on the
-    device. The start state is `flight.UAVState.hover` computed by XLA (`_hover`), so its quaternion has the
+    device. The start state is `flight.UAVState.hover` computed by XLA (`hover_host`), so its quaternion has the
     bits of the device computation (NumPy's float32 cos and sin differ from XLA's in the last bit)."""
     parts = [ep.target.geoms("target")] + [d.geoms("distractor") for d in ep.distractors]
     geoms = Geoms.concatenate(parts + [maps.episode_map(ep).geoms])
@@ -187,7 +187,7 @@ def episode_host_arrays(ep: Episode, host_id: int, config: EvalConfig, pad_geoms
         target=host(ep.target_position, np.float32), distractors=dist,
         distractor_valid=dvalid, ref_path=ref,
         ref_valid=np.arange(pmax) < len(p), bearing=host(bearing_direction(ep)),
-        start=_hover(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
+        start=hover_host(np.asarray(ep.start_pos, np.float32), np.float32(ep.start_yaw)),
         host_id=np.int32(host_id), instruction=host(text.encode(ep.instruction)), real=np.bool_(True),
         target_points=host(tpts), target_points_valid=host(tpv),
         target_size=host(objects.object_size(ep.target.type), np.float32),
@@ -213,7 +213,7 @@ def _hover_jit(pos, yaw):
     return flight.UAVState.hover(pos, yaw)
 
 
-def _hover(pos, yaw) -> flight.UAVState:
+def hover_host(pos, yaw) -> flight.UAVState:
     """`flight.UAVState.hover(pos, yaw)` by XLA, as NumPy arrays (one compiled call instead of nine eager ops;
     bit-identical to the eager ops: tests/test_batching.py)."""
     return jax.tree.map(np.asarray, _hover_jit(pos, yaw))
