@@ -50,9 +50,7 @@ def builtin_knob_sets() -> dict[str, Path]:
 def knob_path(spec) -> Path:
     """The file a `--surrogate-params` value names: an existing path, else a built-in knob set's file."""
     path = Path(spec)
-    if not path.exists() and str(spec) in builtin_knob_sets():
-        return builtin_knob_sets()[str(spec)]
-    return path
+    return path if path.exists() else builtin_knob_sets().get(str(spec), path)
 
 
 class KnobFileError(SettingsError):

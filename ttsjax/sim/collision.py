@@ -80,7 +80,7 @@ def to_device_geoms(geoms: scene_lib.Geoms, pad_to: int | None = None) -> Device
 
     Padding rows are invalid spheres of radius 0 placed 1e6 m away. Raises ValueError if the scene has more
     geoms than `pad_to`."""
-    return DeviceGeoms(**{k: jnp.asarray(v) for k, v in _to_numpy_rows(geoms, pad_to).items()})
+    return jax.tree.map(jnp.asarray, host_geoms(geoms, pad_to))
 
 
 def host_geoms(geoms: scene_lib.Geoms, pad_to: int | None = None) -> DeviceGeoms:
