@@ -81,6 +81,8 @@ def main():
     ap.add_argument("--par", type=int, default=3)
     ap.add_argument("--ser", type=int, default=2)
     ap.add_argument("--tail", default="shrink", help="full or shrink (ignored by a checkout without the option)")
+    ap.add_argument("--flight-chunk", type=int, default=None,
+                    help="EvalConfig.flight_chunk (default: the engine's; ignored by a checkout without it)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--step-repeats", type=int, default=5)
     ap.add_argument("--no-writer", action="store_true", help="no results folder (the loop alone)")
@@ -89,9 +91,12 @@ def main():
     args = ap.parse_args()
     setup_jax()
     eps = E.load_split(args.split)[: args.episodes]
-    has_tail = "tail" in {f.name for f in dataclasses.fields(EV.EvalConfig)}
+    fields = {f.name for f in dataclasses.fields(EV.EvalConfig)}
+    has_tail = "tail" in fields
     for engine in args.engine.split(","):
         extra = {"tail": args.tail} if has_tail else {}
+        if "flight_chunk" in fields:
+            extra["flight_chunk"] = args.flight_chunk
         config = EV.EvalConfig(batch_size=min(args.batch_size, len(eps)), engine=engine,
                                resolution=args.resolution, p_max=args.par, s_max=args.ser, **extra)
         ev = EV.Evaluator(config)
@@ -135,6 +140,7 @@ def main():
             "protocol": protocol_name(config),
             "engine": engine, "episodes": len(eps), "split": args.split, "B": b, "resolution": args.resolution,
             "par": args.par, "ser": args.ser, "tail": args.tail if has_tail else None,
+            "flight_chunk": getattr(config, "flight_chunk", None),
             "writer": not args.no_writer,
             "median": {"loop_rate": med("loop_rate"), "fused_rate": med("fused_rate"), "ratio": med("ratio"),
                        "loop_wall_s": med("loop_wall_s"), "stage_seconds": stage_median,
@@ -145,7 +151,7 @@ def main():
             "repeats": reps,
             "command": "python benchmarks/bench_loop.py " + " ".join(
                 f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-                if k not in ("out_dir", "label", "engine", "no_writer")) + f" --engine {engine}"
+                if k not in ("out_dir", "label", "engine", "no_writer") and v is not None) + f" --engine {engine}"
                 + (" --no-writer" if args.no_writer else ""),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__},
             "note": "ratio = loop episode-decisions/s over fused-step episode-decisions/s, each repeat side by "

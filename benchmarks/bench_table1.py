@@ -12,8 +12,9 @@ The knobs are the baseline protocol's knob set (`--knobs protocol`, what `ttsjax
 paper's single pass) or a named set or knob file; a checkout without knob sets runs its built-in values.
 
 The persistent compilation cache is used as `ttsjax run` uses it (cli.common.setup_jax): a second run reports
-the warm-cache first decision. `--tail` is ignored by a checkout without that option, so the same script
-times an older checkout beside this one (PYTHONPATH=<old checkout> python benchmarks/bench_table1.py ...).
+the warm-cache first decision. `--tail` and `--flight-chunk` are ignored by a checkout without those options, so
+the same script times an older checkout beside this one
+(PYTHONPATH=<old checkout> python benchmarks/bench_table1.py ...).
 """
 
 from __future__ import annotations
@@ -62,17 +63,21 @@ def main():
     ap.add_argument("--tail", default="shrink", help="full or shrink (EvalConfig.tail)")
     ap.add_argument("--knobs", default="protocol", help="protocol (the baseline protocol's knob set), handset, or "
                                                           "a knob file")
+    ap.add_argument("--flight-chunk", type=int, default=None,
+                    help="EvalConfig.flight_chunk (default: the engine's; ignored by a checkout without it)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     setup_jax()
-    has_tail = "tail" in {f.name for f in dataclasses.fields(EV.EvalConfig)}
+    fields = {f.name for f in dataclasses.fields(EV.EvalConfig)}
+    has_tail = "tail" in fields
+    chunk = {"flight_chunk": args.flight_chunk} if "flight_chunk" in fields else {}
     splits = ("ts", "uo", "um")
     eps = []
     for s in splits:
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     config = EV.EvalConfig(p_max=args.par, s_max=args.ser, engine=args.engine, resolution=args.resolution,
                            batch_size=args.batch_size, depth_backend=args.depth_backend,
-                           **({"tail": args.tail} if has_tail else {}))
+                           **({"tail": args.tail} if has_tail else {}), **chunk)
     decisions = {"n": 0, "t": []}
 
     def progress(done, decision, active):
@@ -104,6 +109,7 @@ def main():
         "config": {"engine": args.engine, "resolution": args.resolution, "batch_size": args.batch_size,
                    "par": args.par, "ser": args.ser, "depth_backend": args.depth_backend,
                    "tail": args.tail if has_tail else None,
+                   "flight_chunk": getattr(config, "flight_chunk", None),
                    "decision_time_s": config.decision_time, "physics_steps_per_decision":
                    round(config.decision_time / 0.01), "max_decisions": config.max_decisions},
         "wall_s": wall, "first_decision_s": timing["first_decision_s"], "batch_decisions": decisions["n"],

@@ -313,7 +313,7 @@ class Environment:
         leaf has the batch's leading axis (`take_params`)."""
         ok = jnp.all(jnp.isfinite(decision.waypoint), axis=-1, keepdims=True)
         waypoint = jnp.where(ok, decision.waypoint, obs.position)      # an unusable answer: hover in place
-        result = jax.vmap(self.fly)(state.uav, waypoint, params.gains, params.max_speed)
+        result = self.fly_batch(state.uav, waypoint, params.gains, params.max_speed, state.active)
         positions = jnp.concatenate([obs.position[:, None], result.positions], axis=1)
         r = self.quad.body_radius
         hit = jax.lax.map(lambda x: jax.lax.cond(x[2], lambda: collision.first_collision(x[0], x[1], r),
@@ -340,6 +340,37 @@ class Environment:
                               depth=jnp.where(state.active[:, None, None, None], views[1], state.depth),
                               depth_ok=jnp.where(state.active, hit < 0, state.depth_ok))
         return new, end_pos, stop
+
+    def fly_batch(self, uav: flight.UAVState, waypoint, gains, max_speed, active) -> flight.FlightResult:
+        """Batch: every slot's flight (`flight.make_flight`), leaves with the batch's leading axis B.
+        `EvalConfig.flight_chunk` C = 0: one vmap over the batch. C > 0: `lax.map` over chunks of min(C, B)
+        slots (the last one padded with copies of the last slot), one vmap within each, and a chunk with no
+        active slot is not flown: its slots keep their state (hovering where they are, no thrust, never
+        reached), which `_finish_one` discards as it discards every ended slot's. A slot's numbers depend on
+        its chunk's width and its place in it, not on the other slots' values or on whether they have ended."""
+        fly = jax.vmap(self.fly)
+        b, chunk = active.shape[0], self.config.flight_chunk
+        if chunk == 0:
+            return fly(uav, waypoint, gains, max_speed)
+        chunk = min(chunk, b)
+        n = -(-b // chunk)
+
+        def chunks(x):
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], n * chunk - b, axis=0)]) if n * chunk > b else x
+            return x.reshape((n, chunk) + x.shape[1:])
+
+        def one(x):
+            u, w, g, m, live = x
+            q = u.qpos.astype(jnp.float32)
+            unflown = lambda: flight.FlightResult(  # noqa: E731
+                qpos=q, qvel=u.qvel.astype(jnp.float32),
+                positions=jnp.broadcast_to(q[:, None, :3], (chunk, self.n_steps, 3)),
+                ctrl=jnp.zeros((chunk, self.n_steps, 4), jnp.float32),
+                reached_step=jnp.full((chunk,), -1, jnp.int32))
+            return jax.lax.cond(jnp.any(live), lambda: fly(u, w, g, m), unflown)
+
+        out = jax.lax.map(one, jax.tree.map(chunks, (uav, waypoint, gains, max_speed, active)))
+        return jax.tree.map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:b], out)
 
     def _next_pose(self, state: LoopState, result, positions, hit):
         """(B, 7) the qpos the new state holds (an ended slot keeps its own) as one materialized array

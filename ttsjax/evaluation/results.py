@@ -357,8 +357,9 @@ class RunWriter:
         if has_results and resume:
             stored = json.loads(cfg_path.read_text())
             stored.pop("format", None)
-            if isinstance(stored.get("eval"), dict):   # written before EvalConfig.streams: the legacy derivation
-                stored["eval"].setdefault("streams", "legacy")
+            if isinstance(stored.get("eval"), dict):   # written before these fields: what ran then
+                stored["eval"].setdefault("streams", "legacy")      # the legacy derivation
+                stored["eval"].setdefault("flight_chunk", 0)        # one vmap over the batch
             diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(

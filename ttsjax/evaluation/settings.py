@@ -37,6 +37,10 @@ DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.d
 # legacy values (a visible target recognised with probability 0.6, no false stops).
 STOP_DEFAULTS = {"baseline": (0.9, 0.9), "oracle": (0.6, 0.0)}
 NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
+# EvalConfig.flight_chunk left unset: the engine's (ttsjax.evaluation.env.Environment.fly_batch). MJX flies in
+# chunks of 32 slots, so the tail skips ended chunks' physics (measured, results/bench/flight_chunk.json); the
+# rigid flight, ~10 % of its decision step, stays one vmap over the batch.
+FLIGHT_CHUNK_DEFAULTS = {"mjx": 32, "rigid": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +72,13 @@ class EvalConfig:
         round, candidate) only: not on the episode's position in the list, Par, Ser, p_max or s_max) |
         "legacy" (the derivation of results made before it: the episode's position in the list, a chain of
         splits per decision, `split` over the compiled p_max / s_max).
+    Physics batching:
+      flight_chunk: slots per chunk of the batch's flights (`Environment.fly_batch`): `lax.map` over chunks,
+        one vmap within each, and a chunk whose slots have all ended is not flown, so a run's tail pays only for
+        the chunks still live. 0: one vmap over the whole batch (the only form before 2026-12-22). None (the
+        default) resolves to the engine's, `FLIGHT_CHUNK_DEFAULTS` (mjx 32, rigid 0). A slot's floats depend
+        on the chunk size as they do on the batch size (docs/results.md); they never depend on which other
+        slots have ended.
     """
 
     proposer: str = "surrogate"
@@ -96,8 +107,16 @@ class EvalConfig:
     stuck_tiny_diff: bool = False
     early_end: bool = True
     streams: str = "crn"
+    flight_chunk: int | None = None
 
     def __post_init__(self):
+        if self.flight_chunk is None:       # the engine's (a frozen field: resolved once, recorded as resolved)
+            object.__setattr__(self, "flight_chunk", FLIGHT_CHUNK_DEFAULTS.get(self.engine, 0))
+        if isinstance(self.flight_chunk, bool) or not isinstance(self.flight_chunk, (int, np.integer)) \
+                or self.flight_chunk < 0:
+            raise ValueError(f"flight_chunk must be an integer >= 0 (0: one vmap over the batch), "
+                             f"got {self.flight_chunk!r}")
+        object.__setattr__(self, "flight_chunk", int(self.flight_chunk))
         if self.assistant not in assistant.LEVELS:
             raise ValueError(f"unknown assistant level {self.assistant!r}; valid: {assistant.LEVELS}")
         if self.depth_backend not in depth_lib.BACKENDS:
