@@ -74,9 +74,10 @@ def test_an_ended_chunk_is_not_flown_and_live_slots_never_see_it(engine):
 
 
 def test_flight_chunk_defaults_and_bad_values(capsys, tmp_path):
-    assert EV.EvalConfig(engine="mjx").flight_chunk == 32 and EV.EvalConfig(engine="rigid").flight_chunk == 0
-    assert EV.EvalConfig(engine="rigid", flight_chunk=8).flight_chunk == 8
-    assert EV.EvalConfig(engine="mjx", flight_chunk=0) != EV.EvalConfig(engine="mjx")      # another program
+    assert EV.EvalConfig(engine="mjx").flight_chunk == 0 and EV.EvalConfig(engine="rigid").flight_chunk == 0
+    assert EV.EvalConfig(engine="rigid", flight_chunk=np.int64(8)).flight_chunk == 8
+    assert type(EV.EvalConfig(flight_chunk=np.int64(8)).flight_chunk) is int                # config.json-ready
+    assert EV.EvalConfig(flight_chunk=32) != EV.EvalConfig()                                # another program
     for bad in (-1, True, 2.5, "4"):
         with pytest.raises(ValueError, match="flight_chunk must be an integer >= 0"):
             EV.EvalConfig(flight_chunk=bad)

@@ -164,9 +164,9 @@ class RunOptions:
     tail: str = opt("str", "full", "static", "the last episodes once the queue is empty: full (batch_size slots "
                     "to the end) or shrink (smaller static batches; floats move as for a batch size change)",
                     choices=("full", "shrink"))
-    flight_chunk: int | None = opt("int", None, "static", "slots per chunk of the batch's flights: a chunk whose "
-                                   "episodes have all ended is not flown; 0: one vmap over the batch (results "
-                                   "before 2026-12-22); default: the engine's (mjx 32, rigid 0)", low=0)
+    flight_chunk: int = opt("int", 0, "static", "slots per chunk of the batch's flights: a chunk whose episodes "
+                            "have all ended is not flown (floats move as for a batch size change); 0: one vmap "
+                            "over the batch", low=0)
     seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")

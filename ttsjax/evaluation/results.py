@@ -359,7 +359,8 @@ class RunWriter:
             stored.pop("format", None)
             if isinstance(stored.get("eval"), dict):   # written before these fields: what ran then
                 stored["eval"].setdefault("streams", "legacy")      # the legacy derivation
-                stored["eval"].setdefault("flight_chunk", 0)        # one vmap over the batch
+                if "flight_chunk" in (self.config.get("eval") or {}):   # a config that names it
+                    stored["eval"].setdefault("flight_chunk", 0)    # one vmap over the batch
             diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(

@@ -73,7 +73,7 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
         depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
         decision_time=args.decision_time, max_decisions=args.max_decisions,
         batch_size=-(-min(args.batch_size, max(n_items, 1)) // devices) * devices,
-        tail=getattr(args, "tail", "full"), flight_chunk=getattr(args, "flight_chunk", None), **rules)
+        tail=getattr(args, "tail", "full"), flight_chunk=getattr(args, "flight_chunk", 0), **rules)
 
 
 # The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`).

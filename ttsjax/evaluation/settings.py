@@ -37,10 +37,6 @@ DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.d
 # legacy values (a visible target recognised with probability 0.6, no false stops).
 STOP_DEFAULTS = {"baseline": (0.9, 0.9), "oracle": (0.6, 0.0)}
 NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
-# EvalConfig.flight_chunk left unset: the engine's (ttsjax.evaluation.env.Environment.fly_batch). MJX flies in
-# chunks of 32 slots, so the tail skips ended chunks' physics (measured, results/bench/flight_chunk.json); the
-# rigid flight, ~10 % of its decision step, stays one vmap over the batch.
-FLIGHT_CHUNK_DEFAULTS = {"mjx": 32, "rigid": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,10 +71,11 @@ class EvalConfig:
     Physics batching:
       flight_chunk: slots per chunk of the batch's flights (`Environment.fly_batch`): `lax.map` over chunks,
         one vmap within each, and a chunk whose slots have all ended is not flown, so a run's tail pays only for
-        the chunks still live. 0: one vmap over the whole batch (the only form before 2026-12-22). None (the
-        default) resolves to the engine's, `FLIGHT_CHUNK_DEFAULTS` (mjx 32, rigid 0). A slot's floats depend
-        on the chunk size as they do on the batch size (docs/results.md); they never depend on which other
-        slots have ended.
+        the chunks still live. 0 (the default): one vmap over the whole batch. A slot's floats depend on the
+        chunk size as they do on the batch size (docs/results.md), never on which other slots have ended.
+        Not the default, because it changes floats (one episode of the legacy default run moved its NE by
+        2.3 m) for a small gain while live slots stay scattered over the chunks (MJX, Table-1 size: 135.7 s
+        at 32 against 142.1 s; results/bench/flight_chunk.json and docs/results.md).
     """
 
     proposer: str = "surrogate"
@@ -107,16 +104,14 @@ class EvalConfig:
     stuck_tiny_diff: bool = False
     early_end: bool = True
     streams: str = "crn"
-    flight_chunk: int | None = None
+    flight_chunk: int = 0
 
     def __post_init__(self):
-        if self.flight_chunk is None:       # the engine's (a frozen field: resolved once, recorded as resolved)
-            object.__setattr__(self, "flight_chunk", FLIGHT_CHUNK_DEFAULTS.get(self.engine, 0))
         if isinstance(self.flight_chunk, bool) or not isinstance(self.flight_chunk, (int, np.integer)) \
                 or self.flight_chunk < 0:
             raise ValueError(f"flight_chunk must be an integer >= 0 (0: one vmap over the batch), "
                              f"got {self.flight_chunk!r}")
-        object.__setattr__(self, "flight_chunk", int(self.flight_chunk))
+        object.__setattr__(self, "flight_chunk", int(self.flight_chunk))   # a NumPy integer recorded as int
         if self.assistant not in assistant.LEVELS:
             raise ValueError(f"unknown assistant level {self.assistant!r}; valid: {assistant.LEVELS}")
         if self.depth_backend not in depth_lib.BACKENDS:
