@@ -5,7 +5,8 @@ The cluster tests run one helper (tests/ray_cluster.py) inside a fresh network a
 there Ray binds 127.0.0.1 (outside, it binds the machine's non-loopback address), and nothing it starts
 outlives the helper. The helper starts the two nodes (`ray.cluster_utils.Cluster`, token authentication), runs
 every command of the module against them, and ends the nodes it started. Where `unshare` is not permitted
-they skip, saying so. Marked `ray` (CI runs them; `-m 'not ray'` deselects them).
+they skip, saying so. Marked `ray`, outside the default suite (it costs 150 s of the suite's 15 minutes):
+`python -m pytest -q -m ray`. The pieces that need no cluster (the end of the file) are in the default suite.
 """
 
 import json
@@ -21,7 +22,6 @@ import pytest
 from ttsjax import cli
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.ray
 # The tiny run of every comparison: 4 ci_ts episodes, rigid body, 8² views, single pass, batches of 2. On two
 # task slots a Ray run's shards have 2 episodes, so every command here shares one compiled step (compiled once
 # by the local run, a persistent-cache hit for every worker): the module costs one compile. The rounding of a
@@ -135,6 +135,7 @@ def assert_same_outcomes(got_folder: Path, want_folder: Path) -> float:
     return worst
 
 
+@pytest.mark.ray
 def test_run_on_a_two_node_cluster_matches_the_local_run(cluster_runs):
     for name in ("local", "ray"):
         result, _ = cluster_runs[name]
@@ -149,6 +150,7 @@ def test_run_on_a_two_node_cluster_matches_the_local_run(cluster_runs):
     assert config["eval"] == json.loads((cluster_runs["local"][1] / "config.json").read_text())["eval"]
 
 
+@pytest.mark.ray
 def test_a_worker_killed_mid_task_is_retried_and_every_episode_is_written_once(cluster_runs):
     result, folder = cluster_runs["kill"]
     assert result["killed_pid"] is not None, "no task reached the kill point"
@@ -158,6 +160,7 @@ def test_a_worker_killed_mid_task_is_retried_and_every_episode_is_written_once(c
     assert len(rows(folder)[0]) == 4
 
 
+@pytest.mark.ray
 def test_sweep_on_the_cluster_matches_the_local_sweep(cluster_runs):
     for name in ("sweep_local", "sweep_ray"):
         result, _ = cluster_runs[name]
@@ -176,6 +179,7 @@ def test_sweep_on_the_cluster_matches_the_local_sweep(cluster_runs):
     assert assert_same_outcomes(remote / seed0, cluster_runs["local"][1]) <= FLOAT_TOL
 
 
+@pytest.mark.ray
 def test_a_wrong_token_is_a_one_line_error_and_writes_nothing(cluster_runs):
     result, folder = cluster_runs["wrong_token"]
     assert result["rc"] == 2 and "Traceback" not in result["stderr"], result["stderr"]
