@@ -268,6 +268,8 @@ def _differences(stored: dict, new: dict, prefix: str = "") -> list[str]:
         if k == "eval" and isinstance(a, dict) and isinstance(b, dict):
             a = {kk: vv for kk, vv in a.items() if kk != "batch_size"}
             b = {kk: vv for kk, vv in b.items() if kk != "batch_size"}
+            if "flight_chunk" in b:         # written before the option: one vmap over the batch
+                a.setdefault("flight_chunk", 0)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _differences(a, b, f"{prefix}{k}.")
         elif a != b:
