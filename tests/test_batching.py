@@ -5,6 +5,7 @@ transcription of the baseline loop, run with a scripted step whose episodes end 
 decisions. Then the real loop: the tail's smaller batches, a host proposer, and the MuJoCo depth backend
 (whose scene table is indexed by slot) give the outcomes of runs without refills or without a tail."""
 
+import dataclasses
 from collections import deque
 
 import jax
@@ -411,3 +412,47 @@ def test_close_waits_for_the_part_being_written():
     parts.put(["r"], 0)
     parts.close()                                 # e.g. after an error elsewhere: the lock outlives the write
     assert w.parts == [0]
+
+
+@pytest.mark.parametrize("engine", ["mjx", pytest.param("rigid", marks=pytest.mark.slow)])
+def test_the_compacting_tail_gives_the_full_tail_s_numbers(monkeypatch, engine):
+    """tail "compact" (flights in chunks, each episode kept in its lane within its chunk as the batch shrinks)
+    against tail "full" at the same flight chunk: every record and decision row equal, bit for bit, in one order,
+    while the tail really ran at smaller sizes. 16 episodes through 8 slots, chunks of 2: sizes 8, 4, 2."""
+    monkeypatch.setattr(batching, "TAIL_MIN", 1)
+    eps = episodes.load_split("ci_ts") + episodes.load_split("ci_uo")
+    cfg = dict(EVALUATE, engine=engine, batch_size=8, flight_chunk=2)
+    runs = {}
+    for tail in ("full", "compact"):
+        ev = EV.Evaluator(EV.EvalConfig(**cfg, tail=tail))
+        recs, tables = [], []
+        for r, t in ev.run(eps, ev.default_params()):
+            recs += r
+            tables.append(t)
+        runs[tail] = ([dataclasses.asdict(r) for r in recs], pa.concat_tables(tables), ev.stats)
+    (rec_a, tab_a, st_a), (rec_b, tab_b, st_b) = runs["full"], runs["compact"]
+    assert [r["episode_id"] for r in rec_a] == [r["episode_id"] for r in rec_b]
+    for a, b in zip(rec_a, rec_b):
+        for k in a:
+            x, y = np.asarray(a[k]), np.asarray(b[k])
+            assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), (a["episode_id"], k)
+    assert tab_a.equals(tab_b)
+    assert set(st_a["batch_sizes"]) == {8} and len(set(st_b["batch_sizes"])) > 1, st_b["batch_sizes"]
+    assert st_a["decisions"] == st_b["decisions"]
+
+
+def test_compact_moves_keep_each_live_slot_s_lane():
+    live = np.zeros(16, bool)
+    live[[1, 5, 6, 12]] = True                            # chunks of 4: lanes 1, 1, 2, 0
+    index = batching.compact_index(live, 4, (16, 8, 4))
+    assert len(index) == 8                                # lane 1 holds two: two chunks
+    assert sorted(index[live[index]]) == [1, 5, 6, 12]
+    assert all(p % 4 == s % 4 for p, s in enumerate(index) if live[s])
+    assert len(set(index.tolist())) == 8 and not live[index].sum() > 4
+    assert batching.compact_index(live, 4, (16,)) is None                 # no smaller size
+    assert batching.compact_index(np.ones(16, bool), 4, (16, 8, 4)) is None
+    assert batching.tail_sizes(256, "compact", chunk=32) == (256, 128, 64, 32)
+    assert batching.tail_sizes(256, "compact", multiple=2, chunk=32) == (256, 128, 64)
+    assert batching.tail_sizes(24, "compact", chunk=32) == (24,)
+    with pytest.raises(ValueError, match="needs flight_chunk > 0"):
+        EV.EvalConfig(tail="compact")

@@ -65,20 +65,47 @@ STATE_SKIPPED = ("uav", "dist_history", "key", "depth", "depth_ok")   # LoopStat
 #                                                                        needs them)
 
 
-def tail_sizes(batch_size: int, tail: str = "shrink", multiple: int = 1) -> tuple[int, ...]:
+def tail_sizes(batch_size: int, tail: str = "shrink", multiple: int = 1, chunk: int = 0) -> tuple[int, ...]:
     """The static batch sizes a run may use, largest first: (batch_size,) for tail "full"; for "shrink" also
     batch_size // 2, // 4, ... while at least TAIL_MIN (batch 256: 256, 128, 64, 32, 16; batch 24: 24 only).
     Halving (not quartering) measured better (benchmarks/sim_tail.py): 768 ts episodes at B = 256 with a step cost
     linear in B spends 1.13x the ideal device time with halving, 1.24x with quartering, 1.96x without a tail
     (3,005 episodes: 1.03x, 1.06x, 1.24x); each size is one more compile, done in the background. `multiple`:
-    the smaller sizes it does not divide are left out (a slot axis split over that many devices)."""
+    the smaller sizes it does not divide are left out (a slot axis split over that many devices). "compact"
+    (`chunk`: the flight chunk) keeps only sizes that are whole chunks on every device: the step then flies
+    chunks of the same width at every size."""
     if tail not in TAIL_MODES:
         raise ValueError(f"unknown tail mode {tail!r}; valid: {TAIL_MODES}")
     sizes = [int(batch_size)]
-    while tail == "shrink" and sizes[-1] // TAIL_FACTOR >= TAIL_MIN:
+    while tail != "full" and sizes[-1] // TAIL_FACTOR >= TAIL_MIN:
         sizes.append(sizes[-1] // TAIL_FACTOR)
+    if tail == "compact":       # whole chunks on each of the `multiple` devices (each flies its own chunks)
+        sizes = [s for s in sizes if s == sizes[0] or (s >= chunk * multiple and s % (chunk * multiple) == 0)]
     # a slot axis split over `multiple` devices (Evaluator(devices=...)) takes only sizes it divides
     return tuple(s for s in sizes if s == sizes[0] or s % multiple == 0)
+
+
+def compact_index(live: np.ndarray, chunk: int, sizes: Sequence[int]) -> np.ndarray | None:
+    """The tail "compact" move of a batch whose live slots are `live` (b,) bool: for the smallest size of
+    `sizes` that holds them, `index` (size,) with index[p] the slot moved to position p, such that each live
+    slot keeps its lane in its flight chunk (p = s mod chunk) and the live slots of a lane fill the first
+    chunks; the other positions take ended slots. None when no smaller size holds them. With flights in chunks
+    (`Environment.fly_batch`) and every other piece of the step per slot, the move changes no number
+    (benchmarks/bench_flight_chunk.py; tests/test_batching.py compares a whole run with tail "full")."""
+    b = live.shape[0]
+    lanes = np.arange(b) % chunk
+    need = max(int(np.bincount(lanes[live], minlength=chunk).max()), 1) * chunk if live.any() else chunk
+    fits = [s for s in sizes if s >= need and s < b]
+    if not fits:
+        return None
+    size = min(fits)
+    index = np.full(size, -1, np.int64)
+    for j in range(chunk):
+        mine = np.flatnonzero(live & (lanes == j))
+        index[j + chunk * np.arange(len(mine))] = mine
+    ended = np.flatnonzero(~live)
+    index[index < 0] = ended[: int((index < 0).sum())]
+    return index
 
 
 def refill_bucket(n: int, cap: int) -> int:
@@ -223,7 +250,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     multiple: every batch size a multiple of it (the devices the slot axis is split over; `tail_sizes`)."""
     b_full = env.config.batch_size
     flush_every = flush_every or b_full
-    sizes = tail_sizes(b_full, tail, multiple)
+    sizes = tail_sizes(b_full, tail, multiple, env.config.flight_chunk)
     stats = {} if stats is None else stats
     clock = dict.fromkeys(("wait", "refill", "tail", "dispatch", "rows", "consumer", "staging"), 0.0)
     stats.update(seconds=clock, decisions=0, batch_sizes={})
@@ -232,6 +259,8 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     slot_item = np.full(b_full, -1, np.int64)
     slot_config = np.zeros(b_full, np.int32)
     slot_start = np.zeros(b_full, np.int64)         # first decision of the slot's item
+    slot_rank = np.arange(b_full)                    # the slot's place before the tail moved it: episodes that
+    #                                                  end in one decision are reported in this order
     segments: dict[int, list[tuple[int, int]]] = {}  # item -> [(from decision, slot)], a new one per move
 
     t0 = time.perf_counter()
@@ -277,7 +306,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             ready = time.perf_counter()
             clock["wait"] += ready - tic
             trace.append((*sent_shape, round(ready - sent, 5)))
-            if t == 0 and prewarm and tail == "shrink" and len(sizes) > 1:   # after the first decision
+            if t == 0 and prewarm and tail != "full" and len(sizes) > 1:     # after the first decision
                 pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
                 for size in sizes[1:]:
                     args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(),
@@ -287,6 +316,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             live = slot_item[:b] >= 0
             oldest = int(slot_start[:b][live].min())
             done = np.flatnonzero(live & ~np.asarray(small.active) & (np.asarray(small.termination) != TERM_RUNNING))
+            done = done[np.argsort(slot_rank[done], kind="stable")]     # slot order until "compact" moves one
             done_items = slot_item[done].copy()
             done_starts = slot_start[done].copy()
             incoming = list(range(queue, min(queue + len(done), n)))
@@ -315,17 +345,22 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             clock["staging"] += staging.seconds - staged
             clock["refill"] += time.perf_counter() - tic - (staging.seconds - staged)
             n_live = int((slot_item[:b] >= 0).sum())
-            if tail == "shrink" and queue == n and n_live:
-                target = min(s for s in sizes if s >= n_live)
-                if target < b:
-                    tic = time.perf_counter()
+            if tail != "full" and queue == n and n_live:
+                index = None
+                if tail == "compact":
+                    index = compact_index(slot_item[:b] >= 0, env.config.flight_chunk, sizes)
+                elif (target := min(s for s in sizes if s >= n_live)) < b:
                     keep = np.flatnonzero(slot_item[:b] >= 0)
                     filler = np.flatnonzero(slot_item[:b] < 0)[: target - len(keep)]
                     index = np.sort(np.concatenate([keep, filler]))
+                if index is not None:
+                    tic = time.perf_counter()
+                    target = len(index)
                     eps, state = programs.take((eps, state), index)
                     slot_item[:target], slot_item[target:] = slot_item[index], -1
                     slot_config[:target] = slot_config[index]
                     slot_start[:target] = slot_start[index]
+                    slot_rank[:target] = slot_rank[index]
                     for s, j in enumerate(slot_item[:target]):
                         if j >= 0:
                             segments[int(j)].append((t + 1, s))

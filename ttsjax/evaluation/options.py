@@ -162,8 +162,9 @@ class RunOptions:
                                     "visible target; default: the protocol's", **PROBABILITY)
     batch_size: int = opt("posint", 64, "static")
     tail: str = opt("str", "full", "static", "the last episodes once the queue is empty: full (batch_size slots "
-                    "to the end) or shrink (smaller static batches; floats move as for a batch size change)",
-                    choices=("full", "shrink"))
+                    "to the end), shrink (smaller static batches; floats move as for a batch size change) or "
+                    "compact (smaller batches, each episode kept in its place within its flight chunk: the numbers "
+                    "of full; needs --flight-chunk)", choices=("full", "shrink", "compact"))
     flight_chunk: int = opt("int", 0, "static", "slots per chunk of the batch's flights: a chunk whose episodes "
                             "have all ended is not flown (floats move as for a batch size change); 0: one vmap "
                             "over the batch", low=0)

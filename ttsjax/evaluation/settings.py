@@ -25,8 +25,9 @@ from ttsjax.world.episodes import MAX_DISTRACTORS
 
 TERM_RUNNING = -1
 # How a run's last episodes are batched once the queue is empty (ttsjax.evaluation.batching): "full" keeps
-# batch_size slots to the end (the baseline loop), "shrink" moves them into smaller static batches.
-TAIL_MODES = ("full", "shrink")
+# batch_size slots to the end (the baseline loop), "shrink" moves them into smaller static batches, "compact"
+# too but each episode keeps its place within its flight chunk, which leaves every number as "full" has it.
+TAIL_MODES = ("full", "shrink", "compact")
 TERMINATIONS = M.TERMINATIONS  # ("success_stop", "collision", "no_progress", "max_steps", "stuck", "stopped_far")
 T_SUCCESS, T_COLLISION, T_NO_PROGRESS, T_MAX_STEPS, T_STUCK, T_STOPPED_FAR = range(6)
 DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.detector)
@@ -125,6 +126,9 @@ class EvalConfig:
             raise ValueError(f"resolution must be in 1..256, got {self.resolution}")
         if self.tail not in TAIL_MODES:
             raise ValueError(f"unknown tail mode {self.tail!r}; valid: {TAIL_MODES}")
+        if self.tail == "compact" and self.flight_chunk == 0:
+            raise ValueError("tail 'compact' needs flight_chunk > 0: it moves episodes between flight chunks (with "
+                             "one vmap over the batch, moving an episode changes its floats; use tail 'shrink')")
         if self.max_decisions < 1 or self.batch_size < 1:
             raise ValueError("max_decisions and batch_size must be >= 1")
         if self.detector not in DETECTORS:
