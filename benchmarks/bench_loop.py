@@ -80,9 +80,10 @@ def main():
     ap.add_argument("--resolution", type=int, default=16)
     ap.add_argument("--par", type=int, default=3)
     ap.add_argument("--ser", type=int, default=2)
-    ap.add_argument("--tail", default="shrink", help="full or shrink (ignored by a checkout without the option)")
+    ap.add_argument("--tail", default="shrink",
+                    help="full, shrink or compact (ignored by a checkout without the option)")
     ap.add_argument("--flight-chunk", type=int, default=None,
-                    help="EvalConfig.flight_chunk (default: the engine's; ignored by a checkout without it)")
+                    help="EvalConfig.flight_chunk (default: its default, 0; ignored by a checkout without it)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--step-repeats", type=int, default=5)
     ap.add_argument("--no-writer", action="store_true", help="no results folder (the loop alone)")
@@ -95,7 +96,7 @@ def main():
     has_tail = "tail" in fields
     for engine in args.engine.split(","):
         extra = {"tail": args.tail} if has_tail else {}
-        if "flight_chunk" in fields:
+        if "flight_chunk" in fields and args.flight_chunk is not None:
             extra["flight_chunk"] = args.flight_chunk
         config = EV.EvalConfig(batch_size=min(args.batch_size, len(eps)), engine=engine,
                                resolution=args.resolution, p_max=args.par, s_max=args.ser, **extra)

@@ -60,17 +60,18 @@ def main():
     ap.add_argument("--ser", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=None, help="first N of each split (default: all)")
     ap.add_argument("--depth-backend", default="jax")
-    ap.add_argument("--tail", default="shrink", help="full or shrink (EvalConfig.tail)")
+    ap.add_argument("--tail", default="shrink",
+                    help="full, shrink or compact (EvalConfig.tail; compact needs --flight-chunk)")
     ap.add_argument("--knobs", default="protocol", help="protocol (the baseline protocol's knob set), handset, or "
                                                           "a knob file")
     ap.add_argument("--flight-chunk", type=int, default=None,
-                    help="EvalConfig.flight_chunk (default: the engine's; ignored by a checkout without it)")
+                    help="EvalConfig.flight_chunk (default: its default, 0; ignored by a checkout without it)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     setup_jax()
     fields = {f.name for f in dataclasses.fields(EV.EvalConfig)}
     has_tail = "tail" in fields
-    chunk = {"flight_chunk": args.flight_chunk} if "flight_chunk" in fields else {}
+    chunk = {"flight_chunk": args.flight_chunk} if "flight_chunk" in fields and args.flight_chunk is not None else {}
     splits = ("ts", "uo", "um")
     eps = []
     for s in splits:

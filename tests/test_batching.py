@@ -414,14 +414,16 @@ def test_close_waits_for_the_part_being_written():
     assert w.parts == [0]
 
 
-@pytest.mark.parametrize("engine", ["mjx", pytest.param("rigid", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("engine", ["rigid", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_the_compacting_tail_gives_the_full_tail_s_numbers(monkeypatch, engine):
     """tail "compact" (flights in chunks, each episode kept in its lane within its chunk as the batch shrinks)
     against tail "full" at the same flight chunk: every record and decision row equal, bit for bit, in one order,
-    while the tail really ran at smaller sizes. 16 episodes through 8 slots, chunks of 2: sizes 8, 4, 2."""
+    while the tail really ran at a smaller size. 16 episodes through 4 slots, chunks of 2: sizes 4 and 2. (MJX,
+    the engine it is for, under `-m slow`: its compiles cost a minute; at Table-1 size its metrics equal those
+    of "full" to the last digit, results/bench/table1_mjx_compact32_2026-12-22_warm*.json.)"""
     monkeypatch.setattr(batching, "TAIL_MIN", 1)
     eps = episodes.load_split("ci_ts") + episodes.load_split("ci_uo")
-    cfg = dict(EVALUATE, engine=engine, batch_size=8, flight_chunk=2)
+    cfg = dict(EVALUATE, engine=engine, batch_size=4, flight_chunk=2)
     runs = {}
     for tail in ("full", "compact"):
         ev = EV.Evaluator(EV.EvalConfig(**cfg, tail=tail))
@@ -437,7 +439,7 @@ def test_the_compacting_tail_gives_the_full_tail_s_numbers(monkeypatch, engine):
             x, y = np.asarray(a[k]), np.asarray(b[k])
             assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), (a["episode_id"], k)
     assert tab_a.equals(tab_b)
-    assert set(st_a["batch_sizes"]) == {8} and len(set(st_b["batch_sizes"])) > 1, st_b["batch_sizes"]
+    assert set(st_a["batch_sizes"]) == {4} and set(st_b["batch_sizes"]) == {4, 2}, st_b["batch_sizes"]
     assert st_a["decisions"] == st_b["decisions"]
 
 

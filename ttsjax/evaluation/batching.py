@@ -38,7 +38,11 @@ episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 2**k, at l
 gathered, in slot order, into a batch of that size (padded with ended slots) and the step runs at that size.
 With a JAX-native proposer those sizes are compiled from the start on a background thread (`prewarm`), and
 kept (the persistent compilation cache keeps them across runs). Discrete outcomes do not change; floats move
-by XLA's per-shape rounding, as for a batch size change (docs/results.md).
+by XLA's per-shape rounding, as for a batch size change (docs/results.md). "compact" (needs
+`EvalConfig.flight_chunk` C > 0): the same smaller sizes, whole chunks only, and each live episode moves to a
+position in its lane (position mod C), the lane's episodes filling the first chunks (`compact_index`). The
+flight of a chunk does not depend on which chunk it is, and every other piece of the step is per slot, so the
+numbers are those of "full" at the same chunk, bit for bit, the reporting order included (`slot_rank`).
 """
 
 from __future__ import annotations
