@@ -208,26 +208,36 @@ def scripted_step(lengths):
     (4, "shrink", 1, 3, 11),      # sizes 4, 2, 1
     (8, "shrink", 2, 4, 13),      # sizes 8, 4, 2
     (8, "shrink", 2, 50, 5),      # fewer items than slots: padding slots, one flush at the end
+    (8, "compact", 2, 4, 13),     # sizes 8, 4, 2 in chunks of 2: the order and the decisions of "full"
+    (8, "compact", 2, 4, 8),      # the move swaps slots that then end together (lengths set below)
 ])
 def test_batch_slots_matches_the_plain_loop(monkeypatch, eps, b_full, tail, tail_min, flush_every, n_items):
     monkeypatch.setattr(batching, "TAIL_MIN", tail_min)
-    config = EV.EvalConfig(**SMALL, batch_size=b_full)
+    config = EV.EvalConfig(**SMALL, batch_size=b_full, flight_chunk=2 if tail == "compact" else 0)
     env = Environment(config, QuadParams(), registry.make_proposer("surrogate"))
     rs = np.random.default_rng(b_full + n_items)
     items = [(int(rs.integers(len(eps))), int(rs.integers(3)), 100 + j) for j in range(n_items)]
     lengths = [int(x) for x in rs.integers(1, 9, n_items)]
     lengths[1] = 45                                   # outlives the log ring's first capacity (32)
+    if tail == "compact" and n_items == 8:
+        # after decision 1 slots 1, 2, 5, 6 live (lanes 1, 0, 1, 0) move to 1, 0, 3, 2 of a batch of 4; 1 and 2,
+        # then 5 and 6, end together: reported in the order of their slots before the move
+        lengths = [1, 3, 3, 1, 1, 5, 5, 1]
     calls = []
     stats = {}
     chunks = list(batching.batch_slots(env, batching.Programs(env), scripted_step(lengths), eps, items, 0,
                                        env.pads(eps), tail=tail, flush_every=flush_every,
                                        on_decision=lambda *a: calls.append(a), stats=stats))
-    order, want_chunks, per_size, want_calls = reference_loop(items, lengths, b_full, flush_every,
-                                                              batching.tail_sizes(b_full, tail))
+    order, want_chunks, per_size, want_calls = reference_loop(
+        items, lengths, b_full, flush_every, batching.tail_sizes(b_full, "full" if tail == "compact" else tail))
     assert [[f.item for f in c] for c in chunks] == want_chunks
     assert [f.item for c in chunks for f in c] == order
     assert calls == want_calls
-    assert stats["batch_sizes"] == per_size and stats["decisions"] == len(want_calls)
+    assert stats["decisions"] == len(want_calls)
+    if tail == "compact":                             # the moves change the batch sizes only
+        assert sum(stats["batch_sizes"].values()) == len(want_calls) and len(stats["batch_sizes"]) > 1
+    else:
+        assert stats["batch_sizes"] == per_size
     if tail == "shrink":
         assert len(per_size) > 1                      # the tail did move to a smaller batch
     for f in (f for c in chunks for f in c):
