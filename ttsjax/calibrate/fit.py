@@ -37,6 +37,7 @@ from ttsjax.calibrate import space as SP
 from ttsjax.calibrate.targets import Targets
 from ttsjax.evaluation import knobs as K
 from ttsjax.evaluation.options import RunOptions, SettingsError
+from ttsjax.evaluation.results import eval_as_written
 
 CALIBRATION_FORMAT = "ttsjax.calibration/1"
 GEN_DIR = "generations"
@@ -268,8 +269,7 @@ def _differences(stored: dict, new: dict, prefix: str = "") -> list[str]:
         if k == "eval" and isinstance(a, dict) and isinstance(b, dict):
             a = {kk: vv for kk, vv in a.items() if kk != "batch_size"}
             b = {kk: vv for kk, vv in b.items() if kk != "batch_size"}
-            if "flight_chunk" in b:         # written before the option: one vmap over the batch
-                a.setdefault("flight_chunk", 0)
+            a = eval_as_written(a, b)       # a calibration written before a field: what it ran then
         if isinstance(a, dict) and isinstance(b, dict):
             out += _differences(a, b, f"{prefix}{k}.")
         elif a != b:

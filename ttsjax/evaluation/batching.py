@@ -98,7 +98,7 @@ def compact_index(live: np.ndarray, chunk: int, sizes: Sequence[int]) -> np.ndar
     (benchmarks/bench_flight_chunk.py; tests/test_batching.py compares a whole run with tail "full")."""
     b = live.shape[0]
     lanes = np.arange(b) % chunk
-    need = max(int(np.bincount(lanes[live], minlength=chunk).max()), 1) * chunk if live.any() else chunk
+    need = max(int(np.bincount(lanes[live], minlength=chunk).max()), 1) * chunk
     fits = [s for s in sizes if s >= need and s < b]
     if not fits:
         return None
@@ -350,7 +350,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             clock["refill"] += time.perf_counter() - tic - (staging.seconds - staged)
             n_live = int((slot_item[:b] >= 0).sum())
             if tail != "full" and queue == n and n_live:
-                index = None
+                tic, index = time.perf_counter(), None
                 if tail == "compact":
                     index = compact_index(slot_item[:b] >= 0, env.config.flight_chunk, sizes)
                 elif (target := min(s for s in sizes if s >= n_live)) < b:
@@ -358,7 +358,6 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
                     filler = np.flatnonzero(slot_item[:b] < 0)[: target - len(keep)]
                     index = np.sort(np.concatenate([keep, filler]))
                 if index is not None:
-                    tic = time.perf_counter()
                     target = len(index)
                     eps, state = programs.take((eps, state), index)
                     slot_item[:target], slot_item[target:] = slot_item[index], -1
@@ -369,7 +368,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
                         if j >= 0:
                             segments[int(j)].append((t + 1, s))
                     b = target
-                    clock["tail"] += time.perf_counter() - tic
+                clock["tail"] += time.perf_counter() - tic
             if n_live and overlap:
                 state, log, sent, sent_shape = dispatch(eps, state, b, n_live)
             # ---- decision t's bookkeeping, while the device computes decision t + 1 (overlap)

@@ -247,6 +247,17 @@ def _flatten(obj, prefix=""):
     return {prefix[:-1]: obj}
 
 
+# EvalConfig fields added after results were written without them, and what those results ran: streams
+# "legacy" (the derivation before common random numbers), flight_chunk 0 (one vmap over the batch).
+EVAL_BEFORE_FIELDS = {"streams": "legacy", "flight_chunk": 0}
+
+
+def eval_as_written(stored: Mapping, new: Mapping) -> dict:
+    """A stored config's `eval` with each field of EVAL_BEFORE_FIELDS that it lacks and `new` (the `eval` it is
+    resumed under) names set to what ran then, so the resume checks compare like with like."""
+    return {**{k: v for k, v in EVAL_BEFORE_FIELDS.items() if k in new}, **stored}
+
+
 def config_differences(stored: Mapping, new: Mapping, ignore: Iterable[str] = DEFAULT_IGNORED_CONFIG_KEYS):
     """Dotted keys whose values differ (or exist on one side only), ignoring `ignore` and their children."""
     a, b = _flatten(jsonable(dict(stored))), _flatten(jsonable(dict(new)))
@@ -357,10 +368,8 @@ class RunWriter:
         if has_results and resume:
             stored = json.loads(cfg_path.read_text())
             stored.pop("format", None)
-            if isinstance(stored.get("eval"), dict):   # written before these fields: what ran then
-                stored["eval"].setdefault("streams", "legacy")      # the legacy derivation
-                if "flight_chunk" in (self.config.get("eval") or {}):   # a config that names it
-                    stored["eval"].setdefault("flight_chunk", 0)    # one vmap over the batch
+            if isinstance(stored.get("eval"), dict):   # written before some fields: what ran then
+                stored["eval"] = eval_as_written(stored["eval"], self.config.get("eval") or {})
             diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(
