@@ -35,6 +35,7 @@ from start_batch import start_batch  # noqa: E402  (benchmarks/, the script's fo
 
 from ttsjax.cli.common import setup_jax  # noqa: E402
 from ttsjax.evaluation import loop as EV  # noqa: E402
+from ttsjax.evaluation.protocol import name_of as protocol_name  # noqa: E402
 from ttsjax.sim.flight import UAVState  # noqa: E402
 from ttsjax.sim.quadrotor import ControllerGains  # noqa: E402
 from ttsjax.world import episodes as E  # noqa: E402
@@ -119,7 +120,8 @@ def main():
             row[f"batch_{b}_vs_64"] = slots_differing(ref, steps(args.engine, c, eps[:b]), b)
         invariance[str(c)] = row
         print(f"chunk {c}: slots whose numbers differ over 3 decisions {row}", flush=True)
-    out = {"engine": args.engine, "B": 256, "physics_steps": 500, "timing_s_by_live_slots": timing,
+    out = {"protocol": protocol_name(EV.EvalConfig(engine=args.engine)), "engine": args.engine, "B": 256,
+           "physics_steps": 500, "timing_s_by_live_slots": timing,
            "invariance_slots_differing_of_64": invariance,
            "command": "python benchmarks/bench_flight_chunk.py " + " ".join(sys.argv[1:]),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__},
