@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -79,12 +80,21 @@ def compare(a_dir, b_dir) -> dict:
         floats[f"decision_{c}"] = max((_maxdiff(dec_a[x][c], dec_b[x][c]) for x in keys), default=0.0)
     order = lambda t, cols: t.sort_by([(c, "ascending") for c in cols])  # noqa: E731
     return {
+        "runs": {"a": _described(a_dir), "b": _described(b_dir)},
         "episodes": len(a), "decisions": len(da),
         "discrete_differ": discrete, "float_max_abs_diff_m": floats,
         "episodes_table_equal": _tables_equal(order(ea, ["episode_id"]), order(eb, ["episode_id"])),
         "decisions_table_equal": _tables_equal(order(da, ["episode_id", "step"]), order(db, ["episode_id", "step"])),
         "episode_order_equal": ea.column("episode_id").to_pylist() == eb.column("episode_id").to_pylist(),
     }
+
+
+def _described(folder) -> dict:
+    """The run's folder, protocol and knob set (from its config.json), so a comparison names what it compares."""
+    path = Path(folder) / "config.json"
+    cfg = json.loads(path.read_text()) if path.exists() else {}
+    return {"folder": str(folder), "protocol": cfg.get("protocol"), "knobs": cfg.get("surrogate_params_from"),
+            "eval": cfg.get("eval")}
 
 
 def main(argv=None) -> int:
