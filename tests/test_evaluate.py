@@ -169,9 +169,11 @@ def test_mixed_configurations_in_one_batch_equal_separate_runs(evaluator):
     mixed = {c: [] for c in range(len(configs))}
     for c, recs, _ in evaluator.run_many(eps, configs, items, flush_every=2):
         mixed[c] += recs
+    programs = evaluator.step.jitted._cache_size()
     outcomes = set()
     for c, p in enumerate(configs):
         alone = [r for recs, _ in evaluator.run(eps, p) for r in recs]
+        assert evaluator.step.jitted._cache_size() == programs   # 3 sets and 1 set: one program (config_bucket)
         got = {r.episode_id: r for r in mixed[c]}
         assert sorted(got) == sorted(r.episode_id for r in alone)
         for r in alone:
@@ -206,3 +208,15 @@ def test_stacked_parameters_are_strongly_typed_so_hand_set_ones_share_the_compil
     assert not any(w for _, _, w in jax.tree.leaves(avals[0], is_leaf=lambda x: isinstance(x, tuple)))
     both = stack_params([base, hand])
     assert float(both.max_speed[1]) == 2.0 and float(both.proposer.step_median[1]) == 3.0
+
+
+def test_the_configuration_axis_is_padded_to_a_bucket_with_the_last_set():
+    from ttsjax.evaluation.settings import config_bucket, stack_params
+
+    assert [config_bucket(n) for n in (1, 2, 7, 8, 9, 16, 17, 64, 65)] == [8, 8, 8, 8, 16, 16, 32, 64, 128]
+    base = EV.Evaluator(CONFIG).default_params()
+    sets = [base.replace(max_speed=np.float32(v)) for v in (1.0, 2.0, 3.0)]
+    assert stack_params(sets).max_speed.shape == (3,)
+    padded = stack_params(sets, pad=True)
+    assert padded.max_speed.tolist() == [1.0, 2.0, 3.0] + [3.0] * 5
+    assert padded.proposer.step_median.shape == (8,) and padded.score.weights.shape == (8, 3)

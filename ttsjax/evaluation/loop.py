@@ -243,7 +243,7 @@ class Evaluator:
         if not self.proposer.jax_native and len(params) > 1:
             raise ValueError("a host proposer runs one configuration at a time; got "
                              f"{len(params)} parameter sets")
-        stacked = stack_params(params)
+        stacked = stack_params(params, pad=True)    # one program for 1-8 sets, one for 9-16, ...
         pads = self.env.pads([episodes[k] for k in sorted({it[0] for it in items})])
         if self.proposer.jax_native:
             def step(eps, state, slot_config, slot_items):

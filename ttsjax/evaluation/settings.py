@@ -176,13 +176,29 @@ def metric_names(config: EvalConfig) -> tuple[str, ...]:
     return M.DEFAULT_METRICS + (M.BASELINE_RULE_METRICS if config.baseline_rules else ())
 
 
-def stack_params(params: Sequence[EvalParams]) -> EvalParams:
+# The configuration axis of the stacked parameters is padded to a bucket (`config_bucket`), so runs of 1 to 8
+# parameter sets, then of 9 to 16, ..., share one compiled step (a calibration's generations and its final
+# candidates, a sweep's groups, a single run).
+CONFIG_BUCKET_MIN = 8
+
+
+def config_bucket(n: int) -> int:
+    """The padded size of a configuration axis of n >= 1 sets: the next power of two, at least CONFIG_BUCKET_MIN."""
+    return max(CONFIG_BUCKET_MIN, 1 << (int(n) - 1).bit_length())
+
+
+def stack_params(params: Sequence[EvalParams], pad: bool = False) -> EvalParams:
     """C parameter sets -> one EvalParams whose leaves have a leading configuration axis (C, ...). Every leaf
     is strongly typed (its canonical dtype, weak type dropped): a parameter set by hand (`jnp.float32(3.0)`)
     and the default one (a weak-typed Python float) then share one compiled step instead of compiling it
-    once per weak-type pattern (measured: 4 step compiles of ~10 s in one sweep test before, 2 after)."""
+    once per weak-type pattern (measured: 4 step compiles of ~10 s in one sweep test before, 2 after).
+    pad: the axis holds `config_bucket(C)` sets, the last one repeated (indices 0..C-1 are the given sets; a
+    slot only ever takes one of those, so no number changes)."""
     if not params:
         raise ValueError("no parameter sets given")
+    params = list(params)
+    if pad:
+        params += [params[-1]] * (config_bucket(len(params)) - len(params))
     return jax.tree.map(lambda *a: jnp.asarray(np.stack([np.asarray(jnp.asarray(x)) for x in a])), *params)
 
 
