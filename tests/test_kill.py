@@ -6,8 +6,8 @@ metrics.json, and a clean folder.
 The kill points are `ttsjax.evaluation.run_folder.file_op`'s test-only hook: TTSJAX_TEST_KILL_AT=<op>:<n>
 kills the process just before its n-th `op`. A chain runs one process per kill point, each resuming what the
 one before left, then one clean resume. With `--batch-size 2` the batches (parts) hold exactly 2 episodes, so
-every kill point below is reached (asserted: the process must die by SIGKILL). Every subprocess shares one
-JAX compilation cache, made once per test session.
+every kill point below is reached (asserted: the process must die by SIGKILL). Every subprocess shares the test
+session's JAX compilation cache.
 """
 
 import json
@@ -22,14 +22,18 @@ import pyarrow.parquet as pq
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# The run takes the static settings of test_evaluate's CLI run (Par 2, Ser 1, 8², rigid, 6 decisions), so the two
+# share one compiled step through the session's compile cache. The sweep keeps the default decision limit: its
+# parts follow when episodes end, and the kill points below need them to end at different decisions.
 RUN = ["run", "--split", "ci_ts", "--episodes", "6", "--batch-size", "2", "--resolution", "8", "--engine", "rigid",
-       "--quiet"]
+       "--par", "2", "--ser", "1", "--max-decisions", "6", "--quiet"]
 GRID = """[fixed]
 split = "ci_ts"
 episodes = 3
 engine = "rigid"
 resolution = 8
 batch_size = 2
+ser = 1
 
 [grid]
 par = [1, 2]
@@ -71,8 +75,9 @@ SLOW_SWEEP_CHAINS = {
 
 
 @pytest.fixture(scope="session")
-def jax_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("jax_cache")
+def jax_cache():
+    """The session's compile cache (conftest), shared with the other tests' runs."""
+    return os.environ["TTSJAX_JAX_CACHE"]
 
 
 def ttsjax(args, jax_cache, kill_at=None, cwd=None) -> subprocess.CompletedProcess:
