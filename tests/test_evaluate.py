@@ -97,9 +97,12 @@ def test_interrupted_run_keeps_finished_batches_and_resumes(tmp_path, evaluator,
     def count(done, decision, active):
         calls["n"] += decision is None
 
+    programs = evaluator.step.jitted._cache_size()
     recs, metrics, timing = EV.evaluate(eps, CONFIG, out_dir=tmp_path, evaluator=evaluator, resume=True,
                                         progress=count)
     assert timing["episodes"] == 4 and calls["n"] == 1
+    # padded to the whole run's episodes (pad_episodes), the resume runs the uninterrupted run's program
+    assert evaluator.step.jitted._cache_size() == programs
     table = pq.read_table(tmp_path / "episodes.parquet")
     ids = table.column("episode_id").to_pylist()
     assert sorted(ids) == sorted(e.episode_id for e in eps) and len(set(ids)) == 8

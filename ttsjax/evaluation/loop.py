@@ -205,19 +205,22 @@ class Evaluator:
                             stop=stop)
 
     def run(self, episodes: Sequence[Episode], params: EvalParams, seed: int = 0, indices: Sequence[int] | None = None,
-            on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
+            on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None,
+            pad_episodes: Sequence[Episode] | None = None):
         """Fly episodes through `batch_size` slots; a slot whose episode ends takes the next one (continuous
         batching), so a long episode never holds a whole batch. Yields (EpisodeRecords, decisions table)
         every `flush_every` (default batch_size) finished episodes and at the end. An episode's random stream is
         keyed by its id (`streams="crn"`), or by its entry of `indices` (default 0..n-1) under "legacy", so
-        results do not depend on batching or resuming."""
+        results do not depend on batching or resuming. pad_episodes: see `run_many`."""
         indices = list(range(len(episodes))) if indices is None else list(indices)
         items = [(k, 0, i) for k, i in enumerate(indices)]
-        for _, records, table in self.run_many(episodes, [params], items, seed, on_decision, flush_every):
+        for _, records, table in self.run_many(episodes, [params], items, seed, on_decision, flush_every,
+                                               pad_episodes):
             yield records, table
 
     def run_many(self, episodes: Sequence[Episode], params: Sequence[EvalParams], items=None, seed: int = 0,
-                 on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None):
+                 on_decision: Callable[[int, int, int], None] | None = None, flush_every: int | None = None,
+                 pad_episodes: Sequence[Episode] | None = None):
         """Many configurations in one compiled program: `items` is a sequence of (episode position, config
         index into `params`, random-stream index: used under `streams="legacy"` only, "crn" keys an episode by
         its id); the default is every configuration on every episode, configuration-major, the stream index
@@ -228,7 +231,9 @@ class Evaluator:
         (staging, one jitted refill per decision, the tail under `EvalConfig.tail`) is
         `ttsjax.evaluation.batching.batch_slots`; afterwards `self.stats` holds its host time per stage
         (seconds: wait, refill, staging, tail, dispatch, rows, consumer, records) and the decisions run at
-        each batch size."""
+        each batch size. pad_episodes: the episodes whose sizes set the padded geometry and reference-path
+        shapes (`Environment.pads`; default the items' episodes): a resume passes the whole run's, so it runs
+        the uninterrupted run's program (no new compile, the same shapes) on the episodes left."""
         episodes = list(episodes)
         params = list(params)
         if items is None:
@@ -244,7 +249,7 @@ class Evaluator:
             raise ValueError("a host proposer runs one configuration at a time; got "
                              f"{len(params)} parameter sets")
         stacked = stack_params(params, pad=True)    # one program for 1-8 sets, one for 9-16, ...
-        pads = self.env.pads([episodes[k] for k in sorted({it[0] for it in items})])
+        pads = self.env.pads([episodes[k] for k in sorted({it[0] for it in items})] + list(pad_episodes or []))
         if self.proposer.jax_native:
             def step(eps, state, slot_config, slot_items):
                 return self.step(eps, state, stacked, slot_config)
@@ -352,7 +357,8 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
             parts.poll()
 
     try:
-        for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision):
+        for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision,
+                                     pad_episodes=episodes):
             all_records += records
             if parts is not None:   # written on a background thread; on_written reports it once committed
                 parts.put(records, table)

@@ -250,8 +250,10 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         for ci in [ci for ci, n in queue.remaining.items() if n == 0]:
             _commit(queue, ci, [], None, metrics, progress)
         if items:
+            # padded to every member's episodes, finished or not: a resumed group runs the uninterrupted one's shapes
+            every = [e for c in (group.configs if not group.host else todo) for e in c.episodes]
             for ci, records, table in ev.run_many(queue.episodes, queue.params, items, group.seed, on_decision,
-                                                  flush_every):
+                                                  flush_every, pad_episodes=every):
                 _commit(queue, ci, records, table, metrics, progress)
         progress(queue.total - progress.offset, None, None)
         return {"id": group.id, "configurations": [c.name for c in todo], "episodes": len(items),
