@@ -358,7 +358,7 @@ def evaluate(episodes: Sequence[Episode], config: EvalConfig = EvalConfig(), par
 
     try:
         for records, table in ev.run(todo, params, seed, [index[e.episode_id] for e in todo], on_decision,
-                                     pad_episodes=episodes):
+                                     pad_episodes=episodes if len(todo) < len(episodes) else None):
             all_records += records
             if parts is not None:   # written on a background thread; on_written reports it once committed
                 parts.put(records, table)
