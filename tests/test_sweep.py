@@ -261,16 +261,17 @@ def test_an_interrupted_sweep_resumes_without_redoing_finished_work(tmp_path, mo
     queued = []
     run_many = EV.Evaluator.run_many
 
-    def counting(self, episodes, params, items, *a, **k):
-        queued.append((len(params), len(items)))
-        return run_many(self, episodes, params, items, *a, **k)
+    def counting(self, episodes, params, items, *a, **kw):
+        queued.append((len(params), len(items), len(kw.get("pad_episodes") or [])))
+        return run_many(self, episodes, params, items, *a, **kw)
 
     monkeypatch.setattr(EV.Evaluator, "run_many", counting)
     plan = S.describe(S.plan(S.load_sweep(grid), out))
     assert [line.split()[-1] for line in plan.splitlines()[2:5]] == ["done", str(k), "new"]   # "partial k"
     resumed = S.run_sweep(grid, out, evaluators=evaluators)
-    # g0 (2 configurations on the batch axis) queues only c001's 4 - k missing episodes; g1 its 4
-    assert queued == [(2, 4 - k), (1, 4)]
+    # g0 (2 configurations on the batch axis) queues only c001's 4 - k missing episodes, padded to the 4 the
+    # uninterrupted group had (pad_episodes: its shapes, its compiled program); g1, not resumed, its 4 as they are
+    assert queued == [(2, 4 - k, 4), (1, 4, 0)]
     assert resumed["metrics"] == uninterrupted["metrics"]
     assert (out / "summary.csv").read_text() == (uninterrupted["out"] / "summary.csv").read_text()
     assert S.run_sweep(grid, out, evaluators=evaluators)["groups"] == [] and len(queued) == 2

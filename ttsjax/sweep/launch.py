@@ -250,10 +250,11 @@ def _run_group(sweep, gi, group, todo, evaluators, metrics, progress, flush_ever
         for ci in [ci for ci, n in queue.remaining.items() if n == 0]:
             _commit(queue, ci, [], None, metrics, progress)
         if items:
-            # padded to every member's episodes, finished or not: a resumed group runs the uninterrupted one's shapes
-            every = [e for c in (group.configs if not group.host else todo) for e in c.episodes]
+            # a resumed group is padded to every member's episodes, finished or not: the uninterrupted one's shapes
+            every = {(e.source, e.map_file, e.split, e.episode_id): e for c in queue.members for e in c.episodes}
+            resumed = len(items) < sum(len(c.episodes) for c in queue.members)
             for ci, records, table in ev.run_many(queue.episodes, queue.params, items, group.seed, on_decision,
-                                                  flush_every, pad_episodes=every):
+                                                  flush_every, pad_episodes=list(every.values()) if resumed else None):
                 _commit(queue, ci, records, table, metrics, progress)
         progress(queue.total - progress.offset, None, None)
         return {"id": group.id, "configurations": [c.name for c in todo], "episodes": len(items),
