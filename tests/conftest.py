@@ -27,6 +27,15 @@ else:
 _kept = os.environ.get("TTSJAX_TEST_JAX_CACHE")
 _cache = Path(_kept) if _kept else _tmp / "jax"
 os.environ["TTSJAX_JAX_CACHE"] = str(_cache)          # cli.common.setup_jax, in-process and in subprocesses
+# The suite compiles with XLA's LLVM optimizations off (its programs run for seconds; compiling them is most of
+# its time): a third less time (docs/results.md, "The test suite"). Floats move in their last bits only, as on
+# another CPU; `shipped_env()` gives a subprocess the XLA flags the user runs with (tests/test_default_run.py
+# matches the committed reference under them). TTSJAX_TEST_XLA_OPT=shipped runs the whole suite that way.
+SHIPPED_XLA_FLAGS = os.environ.get("TTSJAX_SHIPPED_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+os.environ["TTSJAX_SHIPPED_XLA_FLAGS"] = SHIPPED_XLA_FLAGS  # inherited by the workers, which see the flag below
+if os.environ.get("TTSJAX_TEST_XLA_OPT", "low") != "shipped" and "xla_backend_optimization_level" not in \
+        SHIPPED_XLA_FLAGS:
+    os.environ["XLA_FLAGS"] = f"{SHIPPED_XLA_FLAGS} --xla_backend_optimization_level=0".strip()
 os.environ["TTSJAX_CACHE"] = str(_tmp / "ttsjax")     # ttsjax.policy.learned.demos.cache_dir
 setup_jax()                                           # CPU, and the cache above, as the commands set it
 
@@ -42,6 +51,15 @@ except ImportError:
 
 # pytest's own cache and bytecode are not the suite's doing (and are git-ignored)
 _OWN = (".pytest_cache", "__pycache__")
+
+
+def shipped_env() -> dict:
+    """os.environ with XLA_FLAGS as the user set them (without the suite's optimization level)."""
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    if SHIPPED_XLA_FLAGS:
+        env["XLA_FLAGS"] = SHIPPED_XLA_FLAGS
+    return env
 
 
 def repo_changes() -> set[str]:

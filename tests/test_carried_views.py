@@ -55,7 +55,7 @@ def test_the_loop_gives_the_same_records_with_and_without_the_carry():
     cfg = EV.EvalConfig(batch_size=2, engine="rigid", resolution=8, max_decisions=12, **BASELINE)
     runs = []
     for carry in (True, False):
-        ev = EV.Evaluator(cfg)
+        ev = EV.Evaluator(cfg, share=False)   # its own environment, changed below
         ev.env.carry_views = carry          # before the step is traced: the state then has no carried fields
         records, table = _run_all(ev, eps)
         runs.append(([dataclasses.asdict(r) for r in records], table))

@@ -13,11 +13,12 @@ float32 ulp (1.2e-7), so it asked for bit-identical floats after all.
 import importlib.util
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
-
-from ttsjax import cli
+from conftest import shipped_env
 
 ROOT = Path(__file__).resolve().parents[1]
 REF = ROOT / "results" / "reference" / "default_run"
@@ -43,8 +44,11 @@ def _close(a, b) -> bool:
 
 
 def test_default_run_matches_the_reference(tmp_path):
+    """In a subprocess with the XLA flags users run with (the suite compiles with LLVM optimizations off,
+    tests/conftest.py), so the build users run is the one matched against the reference."""
     out = tmp_path / "run"
-    assert cli.main(["run", *_check_script().ARGS, "--out", str(out), "--quiet"]) == 0
+    subprocess.run([sys.executable, "-m", "ttsjax.cli", "run", *_check_script().ARGS, "--out", str(out), "--quiet"],
+                   env=shipped_env(), check=True, timeout=1200)
     got, want = pq.read_table(out / "episodes.parquet"), pq.read_table(REF / "episodes.parquet")
     for col in want.column_names:
         assert got.schema.field(col).type == want.schema.field(col).type, col

@@ -223,3 +223,28 @@ def test_the_configuration_axis_is_padded_to_a_bucket_with_the_last_set():
     padded = stack_params(sets, pad=True)
     assert padded.max_speed.tolist() == [1.0, 2.0, 3.0] + [3.0] * 5
     assert padded.proposer.step_median.shape == (8,) and padded.score.weights.shape == (8, 3)
+
+
+def test_evaluators_of_one_key_share_their_programs_and_give_the_same_numbers(evaluator, run):
+    """A second evaluator of an equal static config reuses the first one's jitted functions (no new trace);
+    one that differs in anything the programs depend on builds its own."""
+    import dataclasses
+
+    from ttsjax.sim.quadrotor import QuadParams
+
+    again = EV.Evaluator(EV.EvalConfig(**dataclasses.asdict(CONFIG)))       # equal, not the same object
+    assert again.step is evaluator.step and again._programs is evaluator._programs and again.env is evaluator.env
+    others = [EV.Evaluator(dataclasses.replace(CONFIG, max_decisions=11)),
+              EV.Evaluator(CONFIG, quad=QuadParams(mass=1.6)),
+              EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco"))]   # a host renderer: its own
+    for ev in others:
+        assert ev.step is not evaluator.step and ev.env is not evaluator.env
+    assert EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco")).env is not others[2].env
+    own = EV.Evaluator(CONFIG, share=False)
+    assert own.env is not evaluator.env and own.step is not evaluator.step
+    eps, recs, _, _ = run
+    again_recs = EV.evaluate(eps, CONFIG, evaluator=again)[0]
+    assert [(r.episode_id, r.termination, r.decisions) for r in again_recs] == \
+        [(r.episode_id, r.termination, r.decisions) for r in recs]
+    for a, b in zip(again_recs, recs):
+        np.testing.assert_array_equal(a.path, b.path)

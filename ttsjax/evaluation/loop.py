@@ -52,6 +52,7 @@ no-progress suppresses the decision's stop, so it effectively precedes success_s
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 import time
@@ -100,11 +101,16 @@ def sharding_mesh(devices: int, config: EvalConfig) -> Mesh | None:
     return Mesh(np.array(jax.local_devices()[:devices]), ("d",))
 
 
+# The jitted functions of the last evaluators built, by `Evaluator._programs_key` (least recently used first).
+SHARED_PROGRAMS = 8
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+
+
 class Evaluator:
     """Builds the jitted decision step for a static config and runs batches of episodes through it."""
 
     def __init__(self, config: EvalConfig = EvalConfig(), quad: QuadParams = QuadParams(), host_proposer=None,
-                 devices: int = 1):
+                 devices: int = 1, share: bool = True):
         """devices: how many local devices share the slot axis (the first `devices` of `jax.local_devices()`;
         on a CPU, host devices from `jax_num_cpu_devices` / XLA_FLAGS=--xla_force_host_platform_device_count).
         With more than one, each decision's step runs as a `shard_map` over a one-axis mesh, device d taking
@@ -117,6 +123,14 @@ class Evaluator:
         self.proposer = host_proposer or registry.make_proposer(config.proposer, **(
             {"safety_notice": config.safety_notice, "perception": config.perception}
             if config.proposer == "surrogate" else {}))
+        self.stats: dict = {}                            # host time by stage of the last run_many (batching)
+        place = self._stored_step_place() if self.mesh is None else (None, "")
+        key = self._programs_key(place) if share else None
+        if key is not None and key in _PROGRAMS:
+            _PROGRAMS.move_to_end(key)
+            self.env, self.observe, self.act, self.step, self._select, self._programs = _PROGRAMS[key]
+            self.pipe, self.n_steps = self.env.pipe, self.env.n_steps
+            return
         self.env = Environment(config, quad, self.proposer)
         self.pipe = self.env.pipe
         self.n_steps = self.env.n_steps
@@ -125,14 +139,33 @@ class Evaluator:
         self.observe = jax.jit(self._sharded(self.env.observe, 2))
         self.act = jax.jit(self._sharded(self.env.act, 6))
         if self.mesh is None:
-            self.step = aot.StoredStep(jax.jit(self.step_batch), *self._stored_step_place())
+            self.step = aot.StoredStep(jax.jit(self.step_batch), *place)
         else:   # slots (eps, state, slot_config, the log) split over the mesh; parameters replicated
             d, r = PartitionSpec("d"), PartitionSpec()
             self.step = jax.jit(jax.shard_map(self.step_batch, mesh=self.mesh, in_specs=(d, d, r, d), out_specs=d,
                                               check_vma=False))
         self._select = pipeline.make_select(self.pipe)
         self._programs = batching.Programs(self.env)    # the loop's jitted refill / init / tail gather
-        self.stats: dict = {}                            # host time by stage of the last run_many (batching)
+        if key is not None:
+            _PROGRAMS[key] = (self.env, self.observe, self.act, self.step, self._select, self._programs)
+            while len(_PROGRAMS) > SHARED_PROGRAMS:
+                _PROGRAMS.popitem(last=False)
+
+    def _programs_key(self, place):
+        """What the jitted programs of this evaluator depend on, or None where they are its own: evaluators
+        of equal static config, quadrotor, proposer type and plain proposer settings, stored-step place, on one
+        device with the JAX caster (the MuJoCo backend's host renderer holds a scene), share one set of jitted
+        functions in the process (`_PROGRAMS`), so a second one traces and lowers nothing (a new evaluator
+        otherwise re-traces its step: 4.6 s rigid, 6.6 s MJX at 8², 2 cores, even with a warm disk cache).
+        An evaluator made with share=False has its own (for code that changes its `env` before the first step).
+        Sharing is as reusing the first evaluator, which gives the same numbers (they are pure functions of
+        the key)."""
+        settings = vars(self.proposer)
+        if (self.mesh is not None or self.config.depth_backend != "jax" or not self.proposer.jax_native
+                or not all(v is None or isinstance(v, (bool, int, float, str)) for v in settings.values())):
+            return None
+        return (self.config, self.quad, type(self.proposer), tuple(sorted(settings.items())), place[0],
+                place[1])
 
     def _sharded(self, fn, n_args: int):
         """fn itself on one device; else fn over the mesh with its `n_args` arguments and its results split
