@@ -11,6 +11,8 @@ import pytest
 from ttsjax.evaluation import loop as EV
 from ttsjax.world import episodes
 
+# tests/test_evaluate.py's configuration: its compiled step is shared through the session's compilation cache
+EVALUATE = dict(p_max=2, s_max=2, max_decisions=12, batch_size=4)
 BASE = dict(proposer="surrogate", p_max=3, s_max=1, engine="rigid", resolution=8, max_decisions=4, batch_size=4,
             decision_time=3.0)
 
@@ -90,7 +92,7 @@ def _probs(detect, false_stop):
 
 def test_detect_prob_zero_never_stops_and_one_stops_whenever_the_target_is_seen():
     eps = episodes.load_split("ci_ts") + episodes.load_split("ci_uo")
-    cfg = dict(max_decisions=16, batch_size=8, p_max=2)
+    cfg = EVALUATE                         # tests/test_evaluate.py's compiled step (a session cache hit)
     _, never, t0 = run(eps, _probs(0.0, 0.0), **cfg)
     _, always, t1 = run(eps, _probs(1.0, 0.0), **cfg)
     assert all(r.stop_index == -1 and r.termination != "success_stop" for r in never)
