@@ -28,7 +28,7 @@ _kept = os.environ.get("TTSJAX_TEST_JAX_CACHE")
 _cache = Path(_kept) if _kept else _tmp / "jax"
 os.environ["TTSJAX_JAX_CACHE"] = str(_cache)          # cli.common.setup_jax, in-process and in subprocesses
 # The suite compiles with XLA's LLVM optimizations off (its programs run for seconds; compiling them is most of
-# its time): a third less time (docs/results.md, "The test suite"). Floats move in their last bits only, as on
+# its time): 18 % less test time (README, "Run the tests"). Floats move in their last bits only, as on
 # another CPU; `shipped_env()` gives a subprocess the XLA flags the user runs with (tests/test_default_run.py
 # matches the committed reference under them). TTSJAX_TEST_XLA_OPT=shipped runs the whole suite that way.
 SHIPPED_XLA_FLAGS = os.environ.get("TTSJAX_SHIPPED_XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
@@ -51,6 +51,11 @@ except ImportError:
 
 # pytest's own cache and bytecode are not the suite's doing (and are git-ignored)
 _OWN = (".pytest_cache", "__pycache__")
+
+
+# per-program compiler options that undo the suite's level (jax.jit(..., compiler_options=SHIPPED_COMPILE)), for
+# tests of bit-for-bit equality between two different programs; 3 is XLA's default
+SHIPPED_COMPILE = {"xla_backend_optimization_level": 3}
 
 
 def shipped_env() -> dict:

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import SHIPPED_COMPILE
 
 from ttsjax.evaluation import protocol
 from ttsjax.evaluation.env import Environment
@@ -39,7 +40,9 @@ def _pair(point_chunk=detector.POINT_CHUNK, centre_chunk=detector.CENTRE_CHUNK):
         if culled:
             return detector.object_views(*args, VIEWS == 4, peak, DetectorParams(), 18.0, point_chunk, centre_chunk)
         return _reference(*args, peak, DetectorParams(), 18.0)
-    return (jax.jit(jax.vmap(lambda *a: one(True, *a))), jax.jit(jax.vmap(lambda *a: one(False, *a))))
+    # compiled as users' programs are (the suite's XLA_FLAGS turn LLVM's optimizations off, tests/conftest.py:
+    # there the two programs round the centre depth differently in the last bit)
+    return tuple(jax.jit(jax.vmap(lambda *a, c=c: one(c, *a)), compiler_options=SHIPPED_COMPILE) for c in (True, False))
 
 
 def _assert_same(culled, ref):
@@ -136,7 +139,7 @@ def test_detect_baseline_culled_and_unculled_agree_on_the_verdict(real_batch):
             cam_pos, cam_mat = depth.camera_frames(p, y)
             return detector.detect_baseline(key, g, o, ob, cam_pos, cam_mat, jnp.float32(0.9), jnp.float32(0.9),
                                             DetectorParams(), 18.0, culled=culled)
-        return jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(0), b), batch.geoms, batch.owner, objs,
+        return jax.jit(jax.vmap(one), compiler_options=SHIPPED_COMPILE)(jax.random.split(jax.random.PRNGKey(0), b), batch.geoms, batch.owner, objs,
                                       jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32))
 
     a, r = run(True), run(False)
