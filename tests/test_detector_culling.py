@@ -139,8 +139,9 @@ def test_detect_baseline_culled_and_unculled_agree_on_the_verdict(real_batch):
             cam_pos, cam_mat = depth.camera_frames(p, y)
             return detector.detect_baseline(key, g, o, ob, cam_pos, cam_mat, jnp.float32(0.9), jnp.float32(0.9),
                                             DetectorParams(), 18.0, culled=culled)
-        return jax.jit(jax.vmap(one), compiler_options=SHIPPED_COMPILE)(jax.random.split(jax.random.PRNGKey(0), b), batch.geoms, batch.owner, objs,
-                                      jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32))
+        fn = jax.jit(jax.vmap(one), compiler_options=SHIPPED_COMPILE)
+        return fn(jax.random.split(jax.random.PRNGKey(0), b), batch.geoms, batch.owner, objs,
+                  jnp.asarray(pos, jnp.float32), jnp.asarray(yaw, jnp.float32))
 
     a, r = run(True), run(False)
     for f in ("target_stop", "distractor_stop", "source"):
