@@ -2,6 +2,7 @@
 refinement round's not on Ser or s_max, an episode's not on its position in the list; decision t's keys are
 `fold_in(episode key, t)`. The "legacy" derivation is kept, checked against a transcription of the old code."""
 
+import functools
 import json
 import zlib
 
@@ -41,28 +42,33 @@ def _info():
                        distractors=jnp.asarray([[30.0, 8.0, 10.0]], jnp.float32), distractor_valid=jnp.ones(1, bool))
 
 
-def _decide(p_max, s_max, par, ser, streams="crn", key=jax.random.PRNGKey(5)):
+@functools.lru_cache(maxsize=None)
+def _program(p_max, s_max, streams):
+    """One jitted pipeline per (p_max, s_max, streams), Par and Ser traced (jit keys on the threefry mode)."""
     config = pipeline.PipelineConfig(p_max=p_max, s_max=s_max, streams=streams)
     info = _info()
-    rec = jax.jit(lambda k: pipeline.explore_refine_select(
-        k, _obs(), info, info.target, SURROGATE, SurrogateParams(), pipeline.ScoreParams(), jnp.int32(par),
-        jnp.int32(ser), config))(key)
-    return np.asarray(rec.candidates)          # (s_max, p_max, 3)
+    return jax.jit(lambda k, par, ser: pipeline.explore_refine_select(
+        k, _obs(), info, info.target, SURROGATE, SurrogateParams(), pipeline.ScoreParams(), par, ser,
+        config).candidates)
+
+
+def _decide(p_max, s_max, par, ser, streams="crn", key=jax.random.PRNGKey(5)):
+    return np.asarray(_program(p_max, s_max, streams)(key, jnp.int32(par), jnp.int32(ser)))   # (s_max, p_max, 3)
 
 
 @pytest.mark.parametrize("partitionable", [True, False])
 def test_a_candidate_s_draws_do_not_depend_on_par_or_p_max(partitionable):
     """Also with JAX's non-partitionable threefry, where `split(k, n)[i]` changes with n (legacy then does)."""
     with jax.threefry_partitionable(partitionable):
-        one = _decide(1, 1, 1, 1)
+        one = _decide(3, 1, 1, 1)                                     # Par is traced: one program for Par 1, 3
         three = _decide(3, 1, 3, 1)
         five = _decide(5, 1, 3, 1)
         np.testing.assert_array_equal(three[0, :1], one[0, :1])       # Par 3's candidate 0 is Par 1's
         np.testing.assert_array_equal(five[0, :3], three[0, :3])      # in a p_max 5 program too
         assert not np.allclose(three[0, 0], three[0, 1])              # the candidates do differ
-        if not partitionable:
-            legacy_one, legacy_three = _decide(1, 1, 1, 1, "legacy"), _decide(3, 1, 3, 1, "legacy")
-            assert not np.array_equal(legacy_three[0, :1], legacy_one[0, :1])
+        if not partitionable:                                         # legacy: split over p_max
+            legacy_three, legacy_five = _decide(3, 1, 3, 1, "legacy"), _decide(5, 1, 3, 1, "legacy")
+            assert not np.array_equal(legacy_five[0, :1], legacy_three[0, :1])
 
 
 @pytest.mark.parametrize("partitionable", [True, False])
@@ -70,7 +76,8 @@ def test_a_refinement_round_s_draws_do_not_depend_on_ser_or_s_max(partitionable)
     with jax.threefry_partitionable(partitionable):
         ser2 = _decide(3, 2, 3, 2)
         ser3 = _decide(3, 3, 3, 3)
-        np.testing.assert_array_equal(ser3[:2], ser2)                  # Explore and round 1 shared
+        np.testing.assert_array_equal(ser3[:2], ser2)                  # Explore and round 1 shared (s_max 2, 3)
+        np.testing.assert_array_equal(_decide(3, 3, 3, 2)[:2], ser2)   # Ser 2 in the s_max 3 program
         one_round = _decide(1, 2, 1, 2)
         np.testing.assert_array_equal(ser3[:2, :1], one_round)         # and candidate 0 is Par 1's
 
@@ -79,6 +86,7 @@ def test_the_crn_and_legacy_keys_by_hand():
     """crn: call i of Explore is fold_in(k_explore, i), call i of round r fold_in(fold_in(k_refine, r), i);
     legacy: the old code's splits, transcribed (split over p_max, split(k_refine, s_max - 1)[r - 1])."""
     key, obs, info, params = jax.random.PRNGKey(9), _obs(), _info(), SurrogateParams()
+    propose, refine = jax.jit(SURROGATE.propose), jax.jit(SURROGATE.refine, static_argnums=5)   # one call each
     k_explore, k_refine = jax.random.split(key)
     p_max, s_max = 3, 3
     for streams in ("crn", "legacy"):
@@ -90,11 +98,10 @@ def test_the_crn_and_legacy_keys_by_hand():
         else:
             explore = list(jax.random.split(k_explore, p_max))
             rounds = [list(jax.random.split(k, p_max)) for k in jax.random.split(k_refine, s_max - 1)]
-        cand = [np.asarray(SURROGATE.propose(k, obs, info, params)[0]) for k in explore]
+        cand = [np.asarray(propose(k, obs, info, params)[0]) for k in explore]
         np.testing.assert_allclose(got[0], np.stack(cand), atol=1e-5)
         for r, keys in enumerate(rounds, start=1):
-            cand = [np.asarray(SURROGATE.refine(k, obs, info, params, jnp.asarray(c), r)[0])
-                    for k, c in zip(keys, cand)]
+            cand = [np.asarray(refine(k, obs, info, params, jnp.asarray(c), r)[0]) for k, c in zip(keys, cand)]
             np.testing.assert_allclose(got[r], np.stack(cand), atol=1e-5)
 
 
@@ -156,10 +163,10 @@ def test_decision_keys_are_fold_ins_of_the_episode_key():
     np.testing.assert_array_equal(new.key[1], keys[1, 0])
 
 
-def _by_id(ev, eps, seed=0):
+def _by_id(ev, eps, seed=0, pad_episodes=None):
     """{episode id: (record, that episode's rows of the decisions table as Python lists)}."""
     out = {}
-    for records, table in ev.run(eps, ev.default_params(), seed):
+    for records, table in ev.run(eps, ev.default_params(), seed, pad_episodes=pad_episodes):
         rows = table.to_pylist()
         for r in records:
             out[r.episode_id] = (r, [row for row in rows if row["episode_id"] == r.episode_id])
@@ -184,7 +191,7 @@ def test_an_episode_alone_or_in_another_list_and_order_draws_the_same(evaluator)
     keys its streams. The list spans decisions where episodes end and slots are refilled."""
     eps = episodes.load_split("ci_ts")
     listed = _by_id(evaluator, eps)
-    alone = _by_id(evaluator, [eps[3]])
+    alone = _by_id(evaluator, [eps[3]], pad_episodes=eps)      # padded as the list: the same compiled step
     shuffled = _by_id(evaluator, [eps[i] for i in np.random.default_rng(1).permutation(len(eps))])
     for other in (alone, shuffled):
         for eid, (rec, rows) in other.items():
