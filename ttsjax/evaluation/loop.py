@@ -160,12 +160,19 @@ class Evaluator:
         An evaluator made with share=False has its own (for code that changes its `env` before the first step).
         Sharing is as reusing the first evaluator, which gives the same numbers (they are pure functions of
         the key)."""
-        settings = vars(self.proposer)
-        if (self.mesh is not None or self.config.depth_backend != "jax" or not self.proposer.jax_native
-                or not all(v is None or isinstance(v, (bool, int, float, str)) for v in settings.values())):
+        settings = self._plain_settings()
+        if self.mesh is not None or self.config.depth_backend != "jax" or not self.proposer.jax_native \
+                or settings is None:
             return None
-        return (self.config, self.quad, type(self.proposer), tuple(sorted(settings.items())), place[0],
-                place[1])
+        return (self.config, self.quad, type(self.proposer), settings, place[0], place[1])
+
+    def _plain_settings(self):
+        """The proposer's settings as a sorted tuple where all are plain values (None, bool, int, float, str),
+        else None (then the traced step may depend on more than its settings say)."""
+        settings = vars(self.proposer)
+        if not all(v is None or isinstance(v, (bool, int, float, str)) for v in settings.values()):
+            return None
+        return tuple(sorted(settings.items()))
 
     def _sharded(self, fn, n_args: int):
         """fn itself on one device; else fn over the mesh with its `n_args` arguments and its results split
@@ -191,7 +198,7 @@ class Evaluator:
             return None, ""
         if not self.proposer.jax_native or self.config.depth_backend != "jax":
             return None, ""
-        if not all(v is None or isinstance(v, (bool, int, float, str)) for v in vars(self.proposer).values()):
+        if self._plain_settings() is None:
             return None, ""
         return Path(folder) / "ttsjax-steps", aot.environment_salt(
             "Evaluator.step_batch", repr(self.config), repr(self.quad), type(self.proposer).__qualname__,
