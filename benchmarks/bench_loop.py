@@ -80,10 +80,11 @@ def main():
     ap.add_argument("--resolution", type=int, default=16)
     ap.add_argument("--par", type=int, default=3)
     ap.add_argument("--ser", type=int, default=2)
-    ap.add_argument("--tail", default="shrink",
-                    help="full, shrink or compact (ignored by a checkout without the option)")
+    ap.add_argument("--tail", default=None,
+                    help="full, shrink or compact (default: EvalConfig's; ignored by a checkout without the option)")
     ap.add_argument("--flight-chunk", type=int, default=None,
-                    help="EvalConfig.flight_chunk (default: its default, 0; ignored by a checkout without it)")
+                    help="EvalConfig.flight_chunk (default: its own, 32 since 2026-12-23, 0 before; ignored by a "
+                         "checkout without it)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--step-repeats", type=int, default=5)
     ap.add_argument("--no-writer", action="store_true", help="no results folder (the loop alone)")
@@ -95,7 +96,7 @@ def main():
     fields = {f.name for f in dataclasses.fields(EV.EvalConfig)}
     has_tail = "tail" in fields
     for engine in args.engine.split(","):
-        extra = {"tail": args.tail} if has_tail else {}
+        extra = {"tail": args.tail} if has_tail and args.tail is not None else {}
         if "flight_chunk" in fields and args.flight_chunk is not None:
             extra["flight_chunk"] = args.flight_chunk
         config = EV.EvalConfig(batch_size=min(args.batch_size, len(eps)), engine=engine,
@@ -140,7 +141,7 @@ def main():
         out = {
             "protocol": protocol_name(config),
             "engine": engine, "episodes": len(eps), "split": args.split, "B": b, "resolution": args.resolution,
-            "par": args.par, "ser": args.ser, "tail": args.tail if has_tail else None,
+            "par": args.par, "ser": args.ser, "tail": getattr(config, "tail", None),
             "flight_chunk": getattr(config, "flight_chunk", None),
             "writer": not args.no_writer,
             "median": {"loop_rate": med("loop_rate"), "fused_rate": med("fused_rate"), "ratio": med("ratio"),

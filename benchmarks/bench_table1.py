@@ -60,12 +60,13 @@ def main():
     ap.add_argument("--ser", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=None, help="first N of each split (default: all)")
     ap.add_argument("--depth-backend", default="jax")
-    ap.add_argument("--tail", default="shrink",
-                    help="full, shrink or compact (EvalConfig.tail; compact needs --flight-chunk)")
+    ap.add_argument("--tail", default=None,
+                    help="full, shrink or compact (EvalConfig.tail, default its own; compact needs flight chunks)")
     ap.add_argument("--knobs", default="protocol", help="protocol (the baseline protocol's knob set), handset, or "
                                                           "a knob file")
     ap.add_argument("--flight-chunk", type=int, default=None,
-                    help="EvalConfig.flight_chunk (default: its default, 0; ignored by a checkout without it)")
+                    help="EvalConfig.flight_chunk (default: its own, 32 since 2026-12-23, 0 before; ignored by a "
+                         "checkout without it)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     setup_jax()
@@ -78,7 +79,7 @@ def main():
         eps += E.load_split(s)[: args.episodes] if args.episodes else E.load_split(s)
     config = EV.EvalConfig(p_max=args.par, s_max=args.ser, engine=args.engine, resolution=args.resolution,
                            batch_size=args.batch_size, depth_backend=args.depth_backend,
-                           **({"tail": args.tail} if has_tail else {}), **chunk)
+                           **({"tail": args.tail} if has_tail and args.tail is not None else {}), **chunk)
     decisions = {"n": 0, "t": []}
 
     def progress(done, decision, active):
@@ -109,7 +110,7 @@ def main():
         "protocol": protocol_name(config), "knobs": knobs,
         "config": {"engine": args.engine, "resolution": args.resolution, "batch_size": args.batch_size,
                    "par": args.par, "ser": args.ser, "depth_backend": args.depth_backend,
-                   "tail": args.tail if has_tail else None,
+                   "tail": getattr(config, "tail", None),
                    "flight_chunk": getattr(config, "flight_chunk", None),
                    "decision_time_s": config.decision_time, "physics_steps_per_decision":
                    round(config.decision_time / 0.01), "max_decisions": config.max_decisions},

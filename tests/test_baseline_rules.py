@@ -357,8 +357,9 @@ def test_the_legacy_config_reports_the_old_metrics_and_the_default_the_causes():
     assert (c.detector, c.no_progress_rule, c.stuck, c.stuck_tiny_diff, c.early_end) == (
         "baseline", "monotone", True, False, True) and c.baseline_rules
     assert set(M.BASELINE_RULE_METRICS) <= set(settings.metric_names(c))
-    for name, preset in protocol.PROTOCOLS.items():     # every preset names the same fields, all of EvalConfig's
-        assert set(preset["config"]) == set(protocol.PROTOCOLS["baseline"]["config"]), name
+    for name, preset in protocol.PROTOCOLS.items():     # every preset names the same rules, all of EvalConfig's
+        rules = lambda p: set(p["config"]) - set(protocol.BATCHING)  # noqa: E731  (batching: floats, not rules)
+        assert rules(preset) == rules(protocol.PROTOCOLS["baseline"]), name
         settings.EvalConfig(**preset["config"])
     assert {k: getattr(c, k) for k in protocol.PROTOCOLS["baseline"]["config"]} == \
         protocol.PROTOCOLS["baseline"]["config"]      # the default config is the baseline protocol

@@ -65,7 +65,11 @@ def test_the_tail_option_is_one_of_the_settings_modes():
     from ttsjax.evaluation.options import OPTIONS
     from ttsjax.evaluation.settings import TAIL_MODES
 
-    assert OPTIONS["tail"].choices == TAIL_MODES and OPTIONS["tail"].default == EV.EvalConfig().tail == "full"
+    assert OPTIONS["tail"].choices == TAIL_MODES and OPTIONS["tail"].default is None
+    # unset, the tail compacts with flight chunks (the default, 32) and keeps the full batch without them
+    assert (EV.EvalConfig().flight_chunk, EV.EvalConfig().tail) == (32, "compact")
+    assert EV.EvalConfig(flight_chunk=0).tail == "full" and EV.EvalConfig(flight_chunk=8).tail == "compact"
+    assert EV.EvalConfig(flight_chunk=0, tail="shrink").tail == "shrink"
 
 
 def test_a_staged_episode_is_env_load_without_the_slot(env, eps):
@@ -467,4 +471,4 @@ def test_compact_moves_keep_each_live_slot_s_lane():
     assert batching.tail_sizes(256, "compact", multiple=2, chunk=32) == (256, 128, 64)
     assert batching.tail_sizes(24, "compact", chunk=32) == (24,)
     with pytest.raises(ValueError, match="needs flight_chunk > 0"):
-        EV.EvalConfig(tail="compact")
+        EV.EvalConfig(tail="compact", flight_chunk=0)

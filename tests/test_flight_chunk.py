@@ -74,10 +74,11 @@ def test_an_ended_chunk_is_not_flown_and_live_slots_never_see_it(engine):
 
 
 def test_flight_chunk_defaults_and_bad_values(capsys, tmp_path):
-    assert EV.EvalConfig(engine="mjx").flight_chunk == 0 and EV.EvalConfig(engine="rigid").flight_chunk == 0
+    # the default since 2026-12-23, both engines (0, one vmap over the batch, before it)
+    assert EV.EvalConfig(engine="mjx").flight_chunk == 32 and EV.EvalConfig(engine="rigid").flight_chunk == 32
     assert EV.EvalConfig(engine="rigid", flight_chunk=np.int64(8)).flight_chunk == 8
     assert type(EV.EvalConfig(flight_chunk=np.int64(8)).flight_chunk) is int                # config.json-ready
-    assert EV.EvalConfig(flight_chunk=32) != EV.EvalConfig()                                # another program
+    assert EV.EvalConfig(flight_chunk=0) != EV.EvalConfig()                                 # another program
     for bad in (-1, True, 2.5, "4"):
         with pytest.raises(ValueError, match="flight_chunk must be an integer >= 0"):
             EV.EvalConfig(flight_chunk=bad)
@@ -104,5 +105,5 @@ def test_a_run_written_before_flight_chunk_resumes_only_with_one_vmap(tmp_path):
     forget()
     R.RunWriter(tmp_path, old, True, bootstrap=50).close()    # it flew one vmap over the batch
     forget()
-    with pytest.raises(R.ConfigMismatchError, match="eval.flight_chunk"):
+    with pytest.raises(R.ConfigMismatchError, match="eval.flight_chunk.*resume with --flight-chunk 0: what it ran"):
         R.RunWriter(tmp_path, {**old, "eval": {**old["eval"], "flight_chunk": 32}}, True)

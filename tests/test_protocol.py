@@ -32,6 +32,19 @@ def test_explicit_options_override_the_protocol():
     assert (config.no_progress_rule, config.perception, config.detector) == ("window", "range", "baseline")
 
 
+def test_the_batching_defaults_follow_the_protocol_and_yield_to_explicit_options():
+    # baseline: EvalConfig's flight chunks and compacting tail; legacy: one vmap to the end, as before 2026-12-23
+    assert [(c.flight_chunk, c.tail) for c in (runspec.eval_config(_args(protocol=p), 4)
+                                               for p in ("baseline", "legacy"))] == [(32, "compact"), (0, "full")]
+    assert [(c.flight_chunk, c.tail) for c in (runspec.eval_config(_args(**kw), 4) for kw in (
+        dict(flight_chunk=0), dict(flight_chunk=16, tail="full"), dict(protocol="legacy", flight_chunk=8)))] == [
+        (0, "full"), (16, "full"), (8, "full")]
+    # batching sets floats, not rules: the preset a configuration follows does not depend on it
+    legacy = protocol.PROTOCOLS["legacy"]["config"]
+    assert protocol.name_of(settings.EvalConfig(**{**legacy, "flight_chunk": 32, "tail": "compact"})) == "legacy"
+    assert protocol.name_of(settings.EvalConfig(flight_chunk=0)) == "baseline"
+
+
 def test_stop_probabilities_and_detector_knobs_reach_the_parameters():
     from ttsjax.evaluation import loop as EV
 

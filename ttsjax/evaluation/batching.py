@@ -30,19 +30,20 @@ configurations share it). The code is generic
 over the fields of `EpisodeArrays` and `LoopState` (tree maps); it names only `host_id` and `real` (the slot
 protocol) and the state fields it does not fetch.
 
-The tail (`EvalConfig.tail`): "full" (default, the baseline's loop) keeps `batch_size` slots until the last
-episode ends, so the few episodes still flying when the queue runs dry pay for the whole batch (flight,
-decision and detector are vmapped and cost the same for an ended slot: measured at B = 256, rigid, 16²,
-a step with 4 live episodes costs 80 % of a full one). "shrink": once the queue is empty, whenever the live
-episodes fit a smaller size of `tail_sizes(batch_size)` (batch_size / 2**k, at least `TAIL_MIN`), they are
-gathered, in slot order, into a batch of that size (padded with ended slots) and the step runs at that size.
-With a JAX-native proposer those sizes are compiled from the start on a background thread (`prewarm`), and
-kept (the persistent compilation cache keeps them across runs). Discrete outcomes do not change; floats move
-by XLA's per-shape rounding, as for a batch size change (docs/results.md). "compact" (needs
-`EvalConfig.flight_chunk` C > 0): the same smaller sizes, whole chunks only, and each live episode moves to a
-position in its lane (position mod C), the lane's episodes filling the first chunks (`compact_index`). The
-flight of a chunk does not depend on which chunk it is, and every other piece of the step is per slot, so the
-numbers are those of "full" at the same chunk, bit for bit, the reporting order included (`slot_rank`).
+The tail (`EvalConfig.tail`; "compact" by default, with the default flight chunks): "full" (the baseline's loop)
+keeps `batch_size` slots until the last episode ends, so the few episodes still flying when the queue runs dry pay
+for the whole batch (flight, decision and detector are vmapped and cost the same for an ended slot: measured at B =
+256, rigid, 16², a step with 4 live episodes costs 80 % of a full one).
+"shrink": once the queue is empty, whenever the live episodes fit a smaller size of `tail_sizes(batch_size)`
+(batch_size / 2**k, at least `TAIL_MIN`), they are gathered, in slot order, into a batch of that size (padded with
+ended slots) and the step runs at that size. With a JAX-native proposer those sizes are compiled from the start on
+a background thread (`prewarm`), and kept (the persistent compilation cache keeps them across runs). Discrete
+outcomes do not change; floats move by XLA's per-shape rounding, as for a batch size change (docs/results.md).
+"compact" (the default; needs `EvalConfig.flight_chunk` C > 0): the same smaller sizes, whole chunks only, and each
+live episode moves to a position in its lane (position mod C), the lane's episodes filling the first chunks
+(`compact_index`). The flight of a chunk does not depend on which chunk it is, and every other piece of the step is
+per slot, so the numbers are those of "full" at the same chunk, bit for bit, the reporting order included
+(`slot_rank`).
 """
 
 from __future__ import annotations

@@ -161,13 +161,15 @@ class RunOptions:
     detect_prob: float | None = opt("float", None, "traced", "probability that the detector finds a large, fully "
                                     "visible target; default: the protocol's", **PROBABILITY)
     batch_size: int = opt("posint", 64, "static")
-    tail: str = opt("str", "full", "static", "the last episodes once the queue is empty: full (batch_size slots "
-                    "to the end), shrink (smaller static batches; floats move as for a batch size change) or "
-                    "compact (smaller batches, each episode kept in its place within its flight chunk: the numbers "
-                    "of full; needs --flight-chunk)", choices=("full", "shrink", "compact"))
-    flight_chunk: int = opt("int", 0, "static", "slots per chunk of the batch's flights: a chunk whose episodes "
-                            "have all ended is not flown (floats move as for a batch size change); 0: one vmap "
-                            "over the batch", low=0)
+    tail: str | None = opt("str", None, "static", "the last episodes once the queue is empty: full (batch_size "
+                           "slots to the end), shrink (smaller static batches; floats move as for a batch size "
+                           "change) or compact (smaller batches, each episode kept in its place within its flight "
+                           "chunk: the numbers of full; needs --flight-chunk > 0); default: the protocol's, else "
+                           "compact with flight chunks, full without", choices=("full", "shrink", "compact"))
+    flight_chunk: int | None = opt("int", None, "static", "slots per chunk of the batch's flights: a chunk whose "
+                                   "episodes have all ended is not flown (floats move as for a batch size "
+                                   "change); 0: one vmap over the batch; default: the protocol's (baseline 32, "
+                                   "legacy 0)", low=0)
     seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")

@@ -15,7 +15,9 @@ can be regenerated exactly.
       (18 m, the target only, recognised with probability 0.6), the hint toward the reference path point 10 m
       ahead, range-based perception (40 m), the "no closer than 10 decisions ago" rule, no stuck rules, no false
       stops. Oracles a real VLM never has: a stop is then always a success. Its random streams too
-      (`streams="legacy"`: keyed by the episode's position in the list).
+      (`streams="legacy"`: keyed by the episode's position in the list), and its batching: one vmap over the
+      batch's flights to the last episode (`flight_chunk=0, tail="full"`, the defaults before 2026-12-23; they
+      set floats, not rules).
 
 `PROTOCOLS[name]` is {"config": EvalConfig field overrides, "params": EvalParams defaults, "knobs": the knob set
 (`ttsjax.evaluation.knobs`: a built-in name or a knob file) applied over them}. An option the user sets
@@ -35,7 +37,8 @@ PROTOCOLS: dict[str, dict] = {
     },
     "legacy": {
         "config": dict(assistant="L1_lookahead", detector="oracle", perception="range", no_progress_rule="window",
-                       stuck=False, stuck_tiny_diff=False, early_end=False, streams="legacy"),
+                       stuck=False, stuck_tiny_diff=False, early_end=False, streams="legacy",
+                       flight_chunk=0, tail="full"),
         "params": dict(detect_prob=0.6, false_stop_prob=0.0),
         "knobs": "handset",
     },
@@ -78,9 +81,13 @@ def default_knobs(name: str, surrogate: bool = True, spec: str | None = None) ->
     return {k: v for k, v in values.items() if surrogate or not k.startswith("surrogate.")}
 
 
+# Settings a preset pins for its floats, not its rules: a configuration follows the preset whatever they are.
+BATCHING = ("flight_chunk", "tail")
+
+
 def name_of(config) -> str:
     """The preset whose rules `config` (an EvalConfig) follows, or "custom" when it matches none."""
     for name, preset in PROTOCOLS.items():
-        if all(getattr(config, k) == v for k, v in preset["config"].items()):
+        if all(getattr(config, k) == v for k, v in preset["config"].items() if k not in BATCHING):
             return name
     return "custom"

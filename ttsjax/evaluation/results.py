@@ -252,6 +252,13 @@ def _flatten(obj, prefix=""):
 EVAL_BEFORE_FIELDS = {"streams": "legacy", "flight_chunk": 0}
 
 
+def batching_hint(stored: Mapping, diff: Sequence[str]) -> str:
+    """What to pass to resume a run whose flight chunks or tail differ (their defaults changed on 2026-12-23)."""
+    ev = stored.get("eval") if isinstance(stored.get("eval"), dict) else {}
+    flags = [f"--{k.replace('_', '-')} {ev[k]}" for k in ("flight_chunk", "tail") if f"eval.{k}" in diff and k in ev]
+    return f" (resume with {' '.join(flags)}: what it ran)" if flags else ""
+
+
 def eval_as_written(stored: Mapping, new: Mapping) -> dict:
     """A stored config's `eval` with each field of EVAL_BEFORE_FIELDS that it lacks and `new` (the `eval` it is
     resumed under) names set to what ran then, so the resume checks compare like with like."""
@@ -373,7 +380,8 @@ class RunWriter:
             diff = config_differences(stored, self.config, ignore_keys)
             if diff:
                 raise ConfigMismatchError(
-                    f"refusing to resume {self.out_dir}: the stored config.json differs in {', '.join(diff)}")
+                    f"refusing to resume {self.out_dir}: the stored config.json differs in {', '.join(diff)}"
+                    + batching_hint(stored, diff))
         elif has_results:  # overwrite
             for p in [*part_files(self.out_dir / "episodes"), *part_files(self.out_dir / "decisions")]:
                 p.unlink()

@@ -72,12 +72,11 @@ def eval_config(args, n_items: int, p_max: int | None = None, s_max: int | None 
         goal_mode=args.goal_mode, safety_notice=not args.no_safety_notice,
         depth_backend=args.depth_backend, resolution=args.resolution, engine=args.engine,
         decision_time=args.decision_time, max_decisions=args.max_decisions,
-        batch_size=-(-min(args.batch_size, max(n_items, 1)) // devices) * devices,
-        tail=getattr(args, "tail", "full"), flight_chunk=getattr(args, "flight_chunk", 0), **rules)
+        batch_size=-(-min(args.batch_size, max(n_items, 1)) // devices) * devices, **rules)
 
 
-# The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`).
-PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule", "streams")
+# The options whose unset value (None) means "the protocol's" (`ttsjax.evaluation.protocol`), else EvalConfig's.
+PROTOCOL_OPTIONS = ("assistant", "detector", "perception", "no_progress_rule", "streams", "tail", "flight_chunk")
 
 
 def detector_knobs(args) -> tuple[dict, list[str]]:

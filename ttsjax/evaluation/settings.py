@@ -69,14 +69,22 @@ class EvalConfig:
         round, candidate) only: not on the episode's position in the list, Par, Ser, p_max or s_max) |
         "legacy" (the derivation of results made before it: the episode's position in the list, a chain of
         splits per decision, `split` over the compiled p_max / s_max).
-    Physics batching:
+    Physics batching and the tail:
       flight_chunk: slots per chunk of the batch's flights (`Environment.fly_batch`): `lax.map` over chunks,
         one vmap within each, and a chunk whose slots have all ended is not flown, so a run's tail pays only for
-        the chunks still live. 0 (the default): one vmap over the whole batch. A slot's floats depend on the
-        chunk size as they do on the batch size (docs/results.md), never on which other slots have ended.
-        Not the default, because it changes floats (one episode of the legacy default run moved its NE by
-        2.3 m) for a small gain while live slots stay scattered over the chunks (MJX, Table-1 size: 135.7 s
-        at 32 against 142.1 s; results/bench/flight_chunk.json and docs/results.md).
+        the chunks still live. 32 (the default since 2026-12-23) | 0: one vmap over the whole batch (the
+        default before, and the "legacy" protocol's). A slot's floats depend on the chunk size as they do on
+        the batch size (docs/results.md), never on which other slots have ended. Against 0 on the same
+        episodes (MJX, baseline protocol): identical discrete outcomes and chosen candidates on ci and 256 `ts`
+        episodes, positions within 2.4e-4 m (results/bench/flight_chunk_compare_*.json); a run whose floats
+        must equal one made before 2026-12-23 passes flight_chunk=0, tail="full" (its config.json says so).
+      tail: how the last episodes are batched once the queue is empty (`ttsjax.evaluation.batching`): "full"
+        (batch_size slots to the end, the baseline's loop), "shrink" (smaller static batches; floats move as
+        for a batch size change) or "compact" (smaller batches, each episode kept in its lane of its flight
+        chunk: the numbers of "full" at the same flight_chunk, bit for bit; needs flight_chunk > 0). Unset
+        (None): "compact" when flight_chunk > 0, else "full". With both defaults the loop over 768 `ts`
+        episodes at B = 256 (MJX, 16²) ran at 1.48x the rate of flight_chunk 0, tail "full" in one session
+        (results/bench/loop_mjx_{compact32,full0}_2026-12-23.json).
     """
 
     proposer: str = "surrogate"
@@ -98,14 +106,14 @@ class EvalConfig:
     max_distractors: int = MAX_DISTRACTORS
     geom_bucket: int = 256
     path_bucket: int = 64
-    tail: str = "full"
+    tail: str | None = None          # None: "compact" when flight_chunk > 0, else "full" (__post_init__)
     detector: str = "baseline"
     no_progress_rule: str = "monotone"
     stuck: bool = True
     stuck_tiny_diff: bool = False
     early_end: bool = True
     streams: str = "crn"
-    flight_chunk: int = 0
+    flight_chunk: int = 32
 
     def __post_init__(self):
         if isinstance(self.flight_chunk, bool) or not isinstance(self.flight_chunk, (int, np.integer)) \
@@ -113,6 +121,8 @@ class EvalConfig:
             raise ValueError(f"flight_chunk must be an integer >= 0 (0: one vmap over the batch), "
                              f"got {self.flight_chunk!r}")
         object.__setattr__(self, "flight_chunk", int(self.flight_chunk))   # a NumPy integer recorded as int
+        if self.tail is None:
+            object.__setattr__(self, "tail", "compact" if self.flight_chunk else "full")
         if self.assistant not in assistant.LEVELS:
             raise ValueError(f"unknown assistant level {self.assistant!r}; valid: {assistant.LEVELS}")
         if self.depth_backend not in depth_lib.BACKENDS:
