@@ -66,8 +66,9 @@ def test_the_tail_option_is_one_of_the_settings_modes():
     from ttsjax.evaluation.settings import TAIL_MODES
 
     assert OPTIONS["tail"].choices == TAIL_MODES and OPTIONS["tail"].default is None
-    # unset, the tail compacts with flight chunks (the default, 32) and keeps the full batch without them
+    # unset, the tail compacts with flight chunks (MJX's default, 32) and keeps the full batch without them
     assert (EV.EvalConfig().flight_chunk, EV.EvalConfig().tail) == (32, "compact")
+    assert (EV.EvalConfig(engine="rigid").flight_chunk, EV.EvalConfig(engine="rigid").tail) == (0, "full")
     assert EV.EvalConfig(flight_chunk=0).tail == "full" and EV.EvalConfig(flight_chunk=8).tail == "compact"
     assert EV.EvalConfig(flight_chunk=0, tail="shrink").tail == "shrink"
 

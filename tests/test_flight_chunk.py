@@ -74,8 +74,9 @@ def test_an_ended_chunk_is_not_flown_and_live_slots_never_see_it(engine):
 
 
 def test_flight_chunk_defaults_and_bad_values(capsys, tmp_path):
-    # the default since 2026-12-23, both engines (0, one vmap over the batch, before it)
-    assert EV.EvalConfig(engine="mjx").flight_chunk == 32 and EV.EvalConfig(engine="rigid").flight_chunk == 32
+    # unset: chunks of 32 with MJX, one vmap with rigid physics (since 2026-12-23; one vmap for both before)
+    assert EV.EvalConfig(engine="mjx").flight_chunk == 32 and EV.EvalConfig(engine="rigid").flight_chunk == 0
+    assert EV.EvalConfig(engine="rigid", flight_chunk=16).flight_chunk == 16 and EV.EvalConfig().engine == "mjx"
     assert EV.EvalConfig(engine="rigid", flight_chunk=np.int64(8)).flight_chunk == 8
     assert type(EV.EvalConfig(flight_chunk=np.int64(8)).flight_chunk) is int                # config.json-ready
     assert EV.EvalConfig(flight_chunk=0) != EV.EvalConfig()                                 # another program

@@ -37,8 +37,9 @@ def test_the_batching_defaults_follow_the_protocol_and_yield_to_explicit_options
     assert [(c.flight_chunk, c.tail) for c in (runspec.eval_config(_args(protocol=p), 4)
                                                for p in ("baseline", "legacy"))] == [(32, "compact"), (0, "full")]
     assert [(c.flight_chunk, c.tail) for c in (runspec.eval_config(_args(**kw), 4) for kw in (
-        dict(flight_chunk=0), dict(flight_chunk=16, tail="full"), dict(protocol="legacy", flight_chunk=8)))] == [
-        (0, "full"), (16, "full"), (8, "full")]
+        dict(flight_chunk=0), dict(flight_chunk=16, tail="full"), dict(protocol="legacy", flight_chunk=8),
+        dict(engine="rigid"), dict(engine="rigid", flight_chunk=32)))] == [
+        (0, "full"), (16, "full"), (8, "full"), (0, "full"), (32, "compact")]
     # batching sets floats, not rules: the preset a configuration follows does not depend on it
     legacy = protocol.PROTOCOLS["legacy"]["config"]
     assert protocol.name_of(settings.EvalConfig(**{**legacy, "flight_chunk": 32, "tail": "compact"})) == "legacy"

@@ -168,8 +168,8 @@ class RunOptions:
                            "compact with flight chunks, full without", choices=("full", "shrink", "compact"))
     flight_chunk: int | None = opt("int", None, "static", "slots per chunk of the batch's flights: a chunk whose "
                                    "episodes have all ended is not flown (floats move as for a batch size "
-                                   "change); 0: one vmap over the batch; default: the protocol's (baseline 32, "
-                                   "legacy 0)", low=0)
+                                   "change); 0: one vmap over the batch; default: the protocol's, else 32 with mjx "
+                                   "physics and 0 with rigid (legacy: 0)", low=0)
     seed: int = opt("int", 0, "run", "random seed of every episode's stream, 0 .. 2**32-1", **SEED_RANGE)
     out: str | None = opt("str", None, "sweep", "results folder (default results/runs/<time>)")
     resume: bool = opt("bool", False, "sweep", "continue an interrupted run in --out")

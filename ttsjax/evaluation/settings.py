@@ -38,6 +38,9 @@ DETECTORS = ("oracle", "baseline")           # EvalConfig.detector (ttsjax.sim.d
 # legacy values (a visible target recognised with probability 0.6, no false stops).
 STOP_DEFAULTS = {"baseline": (0.9, 0.9), "oracle": (0.6, 0.0)}
 NO_PROGRESS_RULES = ("window", "monotone")   # EvalConfig.no_progress_rule (ttsjax.evaluation.loop)
+# EvalConfig.flight_chunk when unset, per engine: chunks pay where the flight is most of a decision (MJX); rigid
+# flights are cheap, and its ended slots skip the rest already (EvalConfig's docstring has the measurements).
+DEFAULT_FLIGHT_CHUNK = {"mjx": 32, "rigid": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,18 +75,19 @@ class EvalConfig:
     Physics batching and the tail:
       flight_chunk: slots per chunk of the batch's flights (`Environment.fly_batch`): `lax.map` over chunks,
         one vmap within each, and a chunk whose slots have all ended is not flown, so a run's tail pays only for
-        the chunks still live. 32 (the default since 2026-12-23) | 0: one vmap over the whole batch (the
-        default before, and the "legacy" protocol's). A slot's floats depend on the chunk size as they do on
-        the batch size (docs/results.md), never on which other slots have ended. Against 0 on the same
-        episodes (MJX, baseline protocol): identical discrete outcomes and chosen candidates on ci and 256 `ts`
-        episodes, positions within 2.4e-4 m (results/bench/flight_chunk_compare_*.json); a run whose floats
+        the chunks still live. 0: one vmap over the whole batch. Unset (None): 32 with MJX physics, 0 with
+        rigid (since 2026-12-23; 0 for both before, and under the "legacy" protocol). A slot's floats depend on
+        the chunk size as they do on the batch size (docs/results.md), never on which other slots have ended.
+        MJX, Table-1 size, one session: 67.3 s against 77.8 s at 0, every metric equal; rigid: 41.3 s against
+        40.9 s warm, 60.3 s against 44.4 s cold (three more tail sizes to compile), and one episode of 3,005
+        decided once more (results/bench/table1_*_2026-12-23_*.json), hence 0 for rigid. A run whose floats
         must equal one made before 2026-12-23 passes flight_chunk=0, tail="full" (its config.json says so).
       tail: how the last episodes are batched once the queue is empty (`ttsjax.evaluation.batching`): "full"
         (batch_size slots to the end, the baseline's loop), "shrink" (smaller static batches; floats move as
         for a batch size change) or "compact" (smaller batches, each episode kept in its lane of its flight
         chunk: the numbers of "full" at the same flight_chunk, bit for bit; needs flight_chunk > 0). Unset
-        (None): "compact" when flight_chunk > 0, else "full". With both defaults the loop over 768 `ts`
-        episodes at B = 256 (MJX, 16²) ran at 1.48x the rate of flight_chunk 0, tail "full" in one session
+        (None): "compact" when flight_chunk > 0, else "full". With both defaults the MJX loop over 768 `ts`
+        episodes at B = 256 (16²) ran at 1.48x the rate of flight_chunk 0, tail "full" in one session
         (results/bench/loop_mjx_{compact32,full0}_2026-12-23.json).
     """
 
@@ -113,9 +117,11 @@ class EvalConfig:
     stuck_tiny_diff: bool = False
     early_end: bool = True
     streams: str = "crn"
-    flight_chunk: int = 32
+    flight_chunk: int | None = None  # None: 32 with engine "mjx", 0 with "rigid" (__post_init__)
 
     def __post_init__(self):
+        if self.flight_chunk is None:
+            object.__setattr__(self, "flight_chunk", DEFAULT_FLIGHT_CHUNK.get(self.engine, 0))
         if isinstance(self.flight_chunk, bool) or not isinstance(self.flight_chunk, (int, np.integer)) \
                 or self.flight_chunk < 0:
             raise ValueError(f"flight_chunk must be an integer >= 0 (0: one vmap over the batch), "
