@@ -5,6 +5,7 @@ otherwise. The first process may compile (a cold cache); the others show the war
 results/bench/startup.json.
 
     python benchmarks/bench_startup.py [--runs 3] [--split ci] [--episodes N] [--batch-size 64] [--engine mjx]
+                                       [--flight-chunk C] [--tail full]
 
 Runs the code on PYTHONPATH, so the same script times an older checkout (`--out` elsewhere).
 """
@@ -53,9 +54,12 @@ def main():
     ap.add_argument("--episodes", type=int, default=None)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--engine", default="mjx")
+    ap.add_argument("--flight-chunk", type=int, default=None, help="RunOptions.flight_chunk (default: the run's)")
+    ap.add_argument("--tail", default=None, help="RunOptions.tail (default: the run's)")
     ap.add_argument("--out", default="results/bench/startup.json")
     args = ap.parse_args()
-    options = {"split": args.split, "episodes": args.episodes, "batch_size": args.batch_size, "engine": args.engine}
+    options = {"split": args.split, "episodes": args.episodes, "batch_size": args.batch_size, "engine": args.engine,
+               **{k: getattr(args, k) for k in ("flight_chunk", "tail") if getattr(args, k) is not None}}
     runs = []
     for i in range(args.runs):
         p = subprocess.run([sys.executable, "-c", CHILD, json.dumps(options)], capture_output=True, text=True,
