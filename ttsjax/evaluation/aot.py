@@ -14,6 +14,13 @@ of every file of the ttsjax package (`package_digest`), the jax, jaxlib and mujo
 the x64 flag, the static config, the quadrotor and the proposer's settings. Only pure JAX steps are stored
 (no host callback: not a host proposer, not the MuJoCo depth backend). A stored artifact that cannot be
 read is ignored and rewritten. Results are those of the jitted step (tests/test_aot.py compares them).
+
+Tried and dropped (2026-12-23, jax 0.10.2, CPU): storing the compiled executable instead
+(`jax.experimental.serialize_executable`, which would skip the slower compile of the exported module). A toy
+function and the rigid 8² step at batch 1 loaded and ran in a new process, but the default MJX run's step
+failed at its first call after loading, "NOT_FOUND: Function wrapped_broadcast.25 not found", whether it had
+been compiled afresh or loaded from the persistent cache (which passes its compile options to
+`deserialize_executable`; that API does not).
 """
 
 from __future__ import annotations
