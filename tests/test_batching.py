@@ -458,6 +458,29 @@ def test_the_compacting_tail_gives_the_full_tail_s_numbers(monkeypatch, engine):
     assert st_a["decisions"] == st_b["decisions"]
 
 
+def test_the_tail_sizes_compile_in_the_background_once_the_first_decision_is_reported(monkeypatch):
+    """prewarm: the smaller tail sizes are called (compiled) on the background thread, and only after the first
+    decision was reported (its trace holds the GIL for seconds: it had delayed the first report by 0.75 s)."""
+    import threading
+
+    monkeypatch.setattr(batching, "TAIL_MIN", 1)
+    eps = episodes.load_split("ci_ts") + episodes.load_split("ci_uo")
+    ev = EV.Evaluator(EV.EvalConfig(**dict(EVALUATE, batch_size=4, flight_chunk=2, tail="compact")))
+    reported, calls, inner = [], [], ev.step
+
+    def step(eps_, state, stacked, slot_config):
+        calls.append((threading.current_thread().name, len(slot_config), len(reported)))
+        return inner(eps_, state, stacked, slot_config)
+
+    ev.step = step
+    for _ in ev.run(eps, ev.default_params(), on_decision=lambda *a: reported.append(a)):
+        pass
+    background = [c for c in calls if c[0].startswith("ttsjax-tail-compile")]
+    assert [c[1] for c in background] == [2], calls                  # the one smaller size, once
+    assert background[0][2] >= 1, calls                               # after the first report
+    assert calls[0] == (threading.main_thread().name, 4, 0)
+
+
 def test_compact_moves_keep_each_live_slot_s_lane():
     live = np.zeros(16, bool)
     live[[1, 5, 6, 12]] = True                            # chunks of 4: lanes 1, 1, 2, 0

@@ -246,7 +246,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
     is called after each decision. `stats` (a dict) receives the host time per stage in seconds, the
     decisions run at each batch size, and a trace: per decision (batch size, live episodes, seconds from its
     dispatch to its result: the device's time for it, plus any host work that outlasted it).
-    prewarm: compile `step` at the smaller tail sizes on a background thread from the first decision on (by
+    prewarm: compile `step` at the smaller tail sizes on a background thread once the first decision is reported (by
     calling it once on a gathered part of the batch), so the tail rarely waits for a compile; only for a step
     without side effects (a JAX-native proposer's), as the call is executed.
     overlap: dispatch decision t + 1 before decision t's bookkeeping and results (an asynchronous JAX step);
@@ -311,12 +311,6 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             ready = time.perf_counter()
             clock["wait"] += ready - tic
             trace.append((*sent_shape, round(ready - sent, 5)))
-            if t == 0 and prewarm and tail != "full" and len(sizes) > 1:     # after the first decision
-                pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
-                for size in sizes[1:]:
-                    args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(),
-                            np.full(size, -1))
-                    warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
             tic, staged = time.perf_counter(), staging.seconds
             live = slot_item[:b] >= 0
             oldest = int(slot_start[:b][live].min())
@@ -395,6 +389,14 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
             stats["decisions"] = t
             if on_decision is not None:
                 on_decision(t, n_live, n_finished)
+            if t == 1 and prewarm and tail != "full" and len(sizes) > 1 and n_live:
+                # once the first decision is reported and the second dispatched: the background trace holds
+                # the GIL for seconds, which delayed the first report by 0.75 s (256 ts, B = 256, MJX)
+                pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="ttsjax-tail-compile")
+                for size in sizes[1:]:
+                    args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(),
+                            np.full(size, -1))
+                    warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
             if len(finished) >= flush_every or (finished and not n_live):
                 chunk, finished = finished, []
                 tic = time.perf_counter()
