@@ -143,8 +143,9 @@ class EvalConfig:
         if self.tail not in TAIL_MODES:
             raise ValueError(f"unknown tail mode {self.tail!r}; valid: {TAIL_MODES}")
         if self.tail == "compact" and self.flight_chunk == 0:
-            raise ValueError("tail 'compact' needs flight_chunk > 0: it moves episodes between flight chunks (with "
-                             "one vmap over the batch, moving an episode changes its floats; use tail 'shrink')")
+            raise ValueError("tail 'compact' needs flight_chunk > 0 (unset, it is 0 with rigid physics): it moves "
+                             "episodes between flight chunks (with one vmap over the batch, moving an episode "
+                             "changes its floats; use tail 'shrink')")
         if self.max_decisions < 1 or self.batch_size < 1:
             raise ValueError("max_decisions and batch_size must be >= 1")
         if self.detector not in DETECTORS:
