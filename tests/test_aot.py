@@ -75,26 +75,60 @@ def test_the_package_digest_covers_the_code():
     assert aot.environment_salt("x") != aot.environment_salt("y")
 
 
-@pytest.mark.slow   # ~50 s on 2 cores: XLA compiles the exported step 2-3x slower (why it is opt-in)
-def test_the_evaluator_stores_pure_jax_steps_only_and_only_when_asked(monkeypatch):
-    cfg0 = dict(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12)
-    assert EV.Evaluator(EV.EvalConfig(**cfg0)).step.folder is None           # off by default
-    monkeypatch.setenv("TTSJAX_STORED_STEP", "1")
+def test_committed_arguments_after_uncommitted_ones_compile_the_stored_step_once(tmp_path, args):
+    """The loop feeds a step's (committed) outputs to the next call: the exported module must not be compiled
+    again for them (it was, at every cold run's second decision, until the arguments were committed)."""
+    step = aot.StoredStep(jax.jit(toy), tmp_path, "salt")
+    first = step(*args)                                              # NumPy arguments (uncommitted)
+    again = step(*jax.device_put(args, jax.devices()[0]))            # committed, as the loop's next call
+    assert same(first, again) and len(step._calls) == 1
+    (call, _), = step._calls.values()
+    assert call._cache_size() == 1
+
+
+CHILD = """
+import json, sys
+import numpy as np
+from ttsjax.cli.common import setup_jax
+setup_jax()
+from ttsjax.evaluation import loop as EV
+from ttsjax.world import episodes
+ev = EV.Evaluator(EV.EvalConfig(**json.loads(sys.argv[1])))
+eps = episodes.load_split("ci_ts")[:2]
+paths = [np.asarray(r.path).tolist() for rs, _ in ev.run(eps, ev.default_params()) for r in rs]
+print(json.dumps({"stats": ev.step.stats, "paths": paths}))
+"""
+
+
+def test_the_evaluator_stores_pure_jax_steps_and_a_new_process_loads_them(monkeypatch):
+    import json
+    import os
+    import subprocess
+    import sys
+
     folder = jax.config.jax_compilation_cache_dir         # conftest: the session's temporary cache
     assert folder
-    # tests/test_batch_invariance.py's configuration at batch 1: its stored step is shared in a test session
+    # tests/test_batch_invariance.py's configuration at batch 1 (its program is in the session's cache)
     cfg = dict(proposer="surrogate", p_max=2, s_max=2, engine="rigid", resolution=8, max_decisions=12,
                decision_time=3.0, batch_size=1)
     ev = EV.Evaluator(EV.EvalConfig(**cfg))
-    assert ev.step.folder == Path(folder) / "ttsjax-steps"
+    assert ev.step.folder == Path(folder) / "ttsjax-steps"                       # on by default
     assert EV.Evaluator(EV.EvalConfig(**cfg, depth_backend="mujoco")).step.folder is None
     assert EV.Evaluator(EV.EvalConfig(**{**cfg, "proposer": "cma"})).step.folder is None
+    assert EV.Evaluator(EV.EvalConfig(**cfg), share=False).step.folder is None    # its env may be changed
     assert EV.Evaluator(EV.EvalConfig(**{**cfg, "resolution": 16})).step.salt != ev.step.salt
-    # the stored step's decisions are the plain jit's, bit for bit
+    monkeypatch.setenv("TTSJAX_STORED_STEP", "0")
+    assert EV.Evaluator(EV.EvalConfig(**{**cfg, "max_decisions": 13})).step.folder is None
+    # the stored step's decisions are the plain jit's, bit for bit, in this process and in a new one
     eps = episodes.load_split("ci_ts")[:2]
     stored = [r.path for rs, _ in ev.run(eps, ev.default_params()) for r in rs]   # batch 1: refills, no tail
     assert ev.step.stats["exported"] + ev.step.stats["loaded"] == 1
-    plain = EV.Evaluator(EV.EvalConfig(**cfg))
-    plain.step = aot.StoredStep(jax.jit(plain.step_batch), None, "")
+    plain = EV.Evaluator(EV.EvalConfig(**cfg), share=False)
     want = [r.path for rs, _ in plain.run(eps, plain.default_params()) for r in rs]
     assert len(stored) == 2 and all(np.array_equal(a, b) for a, b in zip(stored, want))
+    env = {**os.environ, "TTSJAX_STORED_STEP": "1"}       # this process's cache folder: the same salt
+    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True, env=env,
+                         check=True)
+    child = json.loads(out.stdout.strip().splitlines()[-1])
+    assert child["stats"] == {"loaded": 1, "exported": 0}, child["stats"]         # no trace
+    assert all(np.array_equal(np.asarray(a), b) for a, b in zip(child["paths"], want))

@@ -1,22 +1,26 @@
 """The decision step kept on disk as a serialized `jax.export` artifact, so a new process skips tracing and
-lowering it (opt-in: `Evaluator` uses it with TTSJAX_STORED_STEP=1 only, since XLA compiles the exported
-module 2-3x slower than the jitted step, a cost every cold run pays). With a warm compilation cache those
-are most of the first decision (measured 2.5 s tracing and 1.0 s lowering of the default MJX step against
-0.8 s loading the compiled program, 2 cores).
+lowering it: with a warm compilation cache those are most of the first decision (default run, MJX, 16²: trace
+2.1 s, lower 0.6 s, loading the compiled program 0.7 s, running it 0.1 s; first decision 1.8 s stored against
+3.5 s jitted, results/README.md). On by default in `Evaluator` (TTSJAX_STORED_STEP=0 turns it off).
 
 `StoredStep(jitted, folder, salt)` is called like the jitted function. Per call signature (the arguments'
 tree structure, shapes, dtypes and weak types) it looks for `folder/<key>.jaxexport`: found, it loads the
 `jax.export.Exported` (pickled, less its vjp builder: `jax.export.serialize` needs the flatbuffers package)
 and calls it, jitted (XLA compiles the module once, through the persistent cache like any program); missing,
-it exports the function (one trace), writes the artifact atomically and uses it. The key
+it exports the function (one trace), writes the artifact atomically and uses it. Every call commits its
+arguments to the default device first: a jitted call keys on that, and the outputs of one step (committed)
+fed to the next had made `jax.jit(exported.call)` compile the whole module a second time at the second
+decision, 10 s of a cold run (the "2-3x slower compile" that had kept the store opt-in until 2026-12-23; the
+exported module itself compiles as fast as the jitted step: 9.8 s against 10.3 s, default run, MJX). The key
 hashes `salt` and the signature; the evaluator's salt holds everything else the trace depends on: the digest
 of every file of the ttsjax package (`package_digest`), the jax, jaxlib and mujoco versions, the backend,
 the x64 flag, the static config, the quadrotor and the proposer's settings. Only pure JAX steps are stored
-(no host callback: not a host proposer, not the MuJoCo depth backend). A stored artifact that cannot be
-read is ignored and rewritten. Results are those of the jitted step (tests/test_aot.py compares them).
+(no host callback: not a host proposer, not the MuJoCo depth backend), and not for an evaluator made with
+share=False (code that changes its env after construction, which the salt cannot see). A stored artifact that
+cannot be read is ignored and rewritten. Results are those of the jitted step (tests/test_aot.py compares them).
 
 Tried and dropped (2026-12-23, jax 0.10.2, CPU): storing the compiled executable instead
-(`jax.experimental.serialize_executable`, which would skip the slower compile of the exported module). A toy
+(`jax.experimental.serialize_executable`, which would also skip the lowering and the cache lookup). A toy
 function and the rigid 8² step at batch 1 loaded and ran in a new process, but the default MJX run's step
 failed at its first call after loading, "NOT_FOUND: Function wrapped_broadcast.25 not found", whether it had
 been compiled afresh or loaded from the persistent cache (which passes its compile options to
@@ -75,6 +79,7 @@ class StoredStep:
         self.stats = {"loaded": 0, "exported": 0}
 
     def __call__(self, *args):
+        args = jax.device_put(args, jax.devices()[0])     # committed, as the outputs it is fed next (docstring)
         if self.folder is None:
             return self.jitted(*args)
         leaves, tree = jax.tree.flatten(args)

@@ -124,7 +124,7 @@ class Evaluator:
             {"safety_notice": config.safety_notice, "perception": config.perception}
             if config.proposer == "surrogate" else {}))
         self.stats: dict = {}                            # host time by stage of the last run_many (batching)
-        place = self._stored_step_place() if self.mesh is None else (None, "")
+        place = self._stored_step_place() if self.mesh is None and share else (None, "")
         key = self._programs_key(place) if share else None
         if key is not None and key in _PROGRAMS:
             _PROGRAMS.move_to_end(key)
@@ -188,13 +188,12 @@ class Evaluator:
         return 1 if self.mesh is None else self.mesh.size
 
     def _stored_step_place(self):
-        """(folder, salt) of the stored step (`ttsjax.evaluation.aot`), opt-in with TTSJAX_STORED_STEP=1:
-        beside the persistent compilation cache, for a pure JAX step whose proposer has only plain settings;
-        (None, "") otherwise (plain jit). Off by default: XLA compiles the exported module 2-3x slower than the
-        jitted step (ci_ts, rigid, 8², batch 3: 34 s against 12 s of backend compile, 2 cores), which a cold
-        run pays in full, against the ~3.5 s of tracing and lowering a warm run saves."""
+        """(folder, salt) of the stored step (`ttsjax.evaluation.aot`) beside the persistent compilation cache,
+        for a pure JAX step whose proposer has only plain settings; (None, "") otherwise (plain jit), and with
+        TTSJAX_STORED_STEP=0. A warm run then skips tracing and lowering its step (default run, MJX: first
+        decision 1.8 s against 3.5 s); a cold one pays its export, about 1 s (results/README.md)."""
         folder = jax.config.jax_compilation_cache_dir
-        if os.environ.get("TTSJAX_STORED_STEP") != "1" or not folder:
+        if os.environ.get("TTSJAX_STORED_STEP", "1") == "0" or not folder:
             return None, ""
         if not self.proposer.jax_native or self.config.depth_backend != "jax":
             return None, ""
