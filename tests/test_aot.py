@@ -86,6 +86,30 @@ def test_committed_arguments_after_uncommitted_ones_compile_the_stored_step_once
     assert call._cache_size() == 1
 
 
+def test_two_threads_store_one_signature_once(tmp_path, args):
+    """The loop and its tail-compile thread may ask for one signature at once: one export, one file, the same
+    results (two threads had written one temporary file and one of them failed)."""
+    import threading
+
+    step = aot.StoredStep(jax.jit(toy), tmp_path, "salt")
+    barrier, out, errors = threading.Barrier(2), [], []
+
+    def call():
+        barrier.wait()
+        try:
+            out.append(step(*args))
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=call) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(out) == 2 and same(out[0], out[1]) and same(out[0], jax.jit(toy)(*args))
+    assert step.stats == {"loaded": 0, "exported": 1} and len(list(tmp_path.iterdir())) == 1
+
+
 CHILD = """
 import json, sys
 import numpy as np

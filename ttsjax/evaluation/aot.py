@@ -33,6 +33,7 @@ import dataclasses
 import functools
 import hashlib
 import pickle
+import threading
 from pathlib import Path
 
 import jax
@@ -76,6 +77,7 @@ class StoredStep:
         self.jitted, self.salt = jitted, salt
         self.folder = Path(folder) if folder is not None else None
         self._calls: dict = {}
+        self._lock = threading.Lock()       # the loop and its tail-compile thread: one export per signature
         self.stats = {"loaded": 0, "exported": 0}
 
     def __call__(self, *args):
@@ -86,7 +88,10 @@ class StoredStep:
         sig = (tree, _signature(leaves))
         entry = self._calls.get(sig)
         if entry is None:
-            entry = self._calls[sig] = self._load_or_export(tree, leaves, sig)
+            with self._lock:
+                entry = self._calls.get(sig)
+                if entry is None:
+                    entry = self._calls[sig] = self._load_or_export(tree, leaves, sig)
         call, _ = entry
         return call(*args)
 

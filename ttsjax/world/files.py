@@ -10,6 +10,7 @@ it was. `ttsjax.evaluation.results` sweeps leftovers of killed writers by the `.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -17,8 +18,9 @@ TMP_PATTERN = ".*.tmp-*"  # glob of the temporary names below
 
 
 def temporary_path(path: Path) -> Path:
-    """The temporary name `atomic_write` writes `path` under first."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    """The temporary name `atomic_write` writes `path` under first: one per process and thread, so two threads
+    writing one file (the loop and its tail-compile thread storing one step) never share it."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
 
 
 def _fsync_folder(folder: Path) -> None:
