@@ -1,7 +1,7 @@
 """The decision step kept on disk as a serialized `jax.export` artifact, so a new process skips tracing and
 lowering it: with a warm compilation cache those are most of the first decision (default run, MJX, 16²: trace
-2.1 s, lower 0.6 s, loading the compiled program 0.7 s, running it 0.1 s; first decision 1.8 s stored against
-3.5 s jitted, results/README.md). On by default in `Evaluator` (TTSJAX_STORED_STEP=0 turns it off).
+2.1 s, lower 0.6 s, loading the compiled program 0.7 s, running it 0.1 s; first decision 0.99 s stored against
+3.38 s jitted, results/README.md). On by default in `Evaluator` (TTSJAX_STORED_STEP=0 turns it off).
 
 `StoredStep(jitted, folder, salt)` is called like the jitted function. Per call signature (the arguments'
 tree structure, shapes, dtypes and weak types) it looks for `folder/<key>.jaxexport`: found, it loads the

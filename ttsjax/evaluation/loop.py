@@ -191,7 +191,7 @@ class Evaluator:
         """(folder, salt) of the stored step (`ttsjax.evaluation.aot`) beside the persistent compilation cache,
         for a pure JAX step whose proposer has only plain settings; (None, "") otherwise (plain jit), and with
         TTSJAX_STORED_STEP=0. A warm run then skips tracing and lowering its step (default run, MJX: first
-        decision 1.8 s against 3.5 s); a cold one pays its export, about 1 s (results/README.md)."""
+        decision 0.99 s against 3.38 s); a cold one pays its export, about 1 s (results/README.md)."""
         folder = jax.config.jax_compilation_cache_dir
         if os.environ.get("TTSJAX_STORED_STEP", "1") == "0" or not folder:
             return None, ""
