@@ -225,23 +225,29 @@ def test_the_configuration_axis_is_padded_to_a_bucket_with_the_last_set():
     assert padded.proposer.step_median.shape == (8,) and padded.score.weights.shape == (8, 3)
 
 
-def test_evaluators_of_one_key_share_their_programs_and_give_the_same_numbers(evaluator, run):
+def test_evaluators_of_one_key_share_their_programs_and_give_the_same_numbers(evaluator, run, monkeypatch):
     """A second evaluator of an equal static config reuses the first one's jitted functions (no new trace);
-    one that differs in anything the programs depend on builds its own."""
+    one that differs in anything the programs depend on builds its own. With the stored step (the default) and
+    without it (TTSJAX_STORED_STEP=0: the key then has no salt to tell configurations apart)."""
     import dataclasses
 
     from ttsjax.sim.quadrotor import QuadParams
 
-    again = EV.Evaluator(EV.EvalConfig(**dataclasses.asdict(CONFIG)))       # equal, not the same object
-    assert again.step is evaluator.step and again._programs is evaluator._programs and again.env is evaluator.env
-    others = [EV.Evaluator(dataclasses.replace(CONFIG, max_decisions=11)),
-              EV.Evaluator(CONFIG, quad=QuadParams(mass=1.6)),
-              EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco"))]   # a host renderer: its own
-    for ev in others:
-        assert ev.step is not evaluator.step and ev.env is not evaluator.env
-    assert EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco")).env is not others[2].env
-    own = EV.Evaluator(CONFIG, share=False)
-    assert own.env is not evaluator.env and own.step is not evaluator.step
+    for stored in ("1", "0"):
+        monkeypatch.setenv("TTSJAX_STORED_STEP", stored)
+        first = evaluator if stored == "1" else EV.Evaluator(CONFIG)
+        again = EV.Evaluator(EV.EvalConfig(**dataclasses.asdict(CONFIG)))       # equal, not the same object
+        assert again.step is first.step and again._programs is first._programs and again.env is first.env
+        others = [EV.Evaluator(dataclasses.replace(CONFIG, max_decisions=11)),
+                  EV.Evaluator(CONFIG, quad=QuadParams(mass=1.6)),
+                  EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco"))]   # a host renderer: its own
+        for ev in others:
+            assert ev.step is not first.step and ev.env is not first.env, stored
+        assert EV.Evaluator(dataclasses.replace(CONFIG, depth_backend="mujoco")).env is not others[2].env
+        own = EV.Evaluator(CONFIG, share=False)
+        assert own.env is not first.env and own.step is not first.step, stored
+    monkeypatch.setenv("TTSJAX_STORED_STEP", "1")
+    again = EV.Evaluator(EV.EvalConfig(**dataclasses.asdict(CONFIG)))
     eps, recs, _, _ = run
     again_recs = EV.evaluate(eps, CONFIG, evaluator=again)[0]
     assert [(r.episode_id, r.termination, r.decisions) for r in again_recs] == \
