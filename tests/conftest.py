@@ -89,3 +89,11 @@ def pytest_sessionfinish(session, exitstatus):
     if new:
         print(f"\nthe test session wrote into the repository: {new}")
         session.exitstatus = 1
+
+
+def step_programs(step) -> int:
+    """How many programs an `aot.StoredStep` has compiled or loaded in this process (its jitted function's own
+    count without a folder): how a test sees that a run needed no new one."""
+    if step.folder is None:
+        return step.jitted._cache_size()
+    return sum(call._cache_size() for call, _ in step._calls.values())

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import step_programs
 from flax import struct
 
 from ttsjax.evaluation import aot
@@ -83,13 +84,13 @@ def test_committed_arguments_after_uncommitted_ones_compile_the_stored_step_once
     again = step(*jax.device_put(args, jax.devices()[0]))            # committed, as the loop's next call
     assert same(first, again) and len(step._calls) == 1
     (call, _), = step._calls.values()
-    assert call._cache_size() == 1 and step.programs() == 1
+    assert call._cache_size() == 1 and step_programs(step) == 1
     step(*(args[0].replace(a=np.zeros(9, np.float32)), args[1]))     # a new signature: a second program
-    assert step.programs() == 2
+    assert step_programs(step) == 2
     plain = aot.StoredStep(jax.jit(lambda *a: toy(*a)), None, "")   # a function of its own (jit caches per function)
     plain(*args)
     plain(*jax.device_put(args, jax.devices()[0]))
-    assert plain.programs() == 1
+    assert step_programs(plain) == 1
 
 
 def test_two_threads_store_one_signature_once(tmp_path, args):

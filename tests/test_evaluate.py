@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from conftest import step_programs
 
 from ttsjax import cli
 from ttsjax.evaluation import loop as EV
@@ -97,12 +98,12 @@ def test_interrupted_run_keeps_finished_batches_and_resumes(tmp_path, evaluator,
     def count(done, decision, active):
         calls["n"] += decision is None
 
-    programs = evaluator.step.programs()
+    programs = step_programs(evaluator.step)
     recs, metrics, timing = EV.evaluate(eps, CONFIG, out_dir=tmp_path, evaluator=evaluator, resume=True,
                                         progress=count)
     assert timing["episodes"] == 4 and calls["n"] == 1
     # padded to the whole run's episodes (pad_episodes), the resume runs the uninterrupted run's program
-    assert evaluator.step.programs() == programs
+    assert step_programs(evaluator.step) == programs
     table = pq.read_table(tmp_path / "episodes.parquet")
     ids = table.column("episode_id").to_pylist()
     assert sorted(ids) == sorted(e.episode_id for e in eps) and len(set(ids)) == 8
@@ -172,11 +173,11 @@ def test_mixed_configurations_in_one_batch_equal_separate_runs(evaluator):
     mixed = {c: [] for c in range(len(configs))}
     for c, recs, _ in evaluator.run_many(eps, configs, items, flush_every=2):
         mixed[c] += recs
-    programs = evaluator.step.programs()
+    programs = step_programs(evaluator.step)
     outcomes = set()
     for c, p in enumerate(configs):
         alone = [r for recs, _ in evaluator.run(eps, p) for r in recs]
-        assert evaluator.step.programs() == programs   # 3 sets and 1 set: one program (config_bucket)
+        assert step_programs(evaluator.step) == programs   # 3 sets and 1 set: one program (config_bucket)
         got = {r.episode_id: r for r in mixed[c]}
         assert sorted(got) == sorted(r.episode_id for r in alone)
         for r in alone:

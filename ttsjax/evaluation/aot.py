@@ -95,13 +95,6 @@ class StoredStep:
         call, _ = entry
         return call(*args)
 
-    def programs(self) -> int:
-        """How many programs the step has compiled or loaded in this process (the jitted function's own count
-        without a folder): a test's way to see that a run needed no new one."""
-        if self.folder is None:
-            return self.jitted._cache_size()
-        return sum(call._cache_size() for call, _ in self._calls.values())
-
     def _path(self, sig) -> Path:
         key = hashlib.sha256(repr((self.salt, str(sig[0]), sig[1])).encode()).hexdigest()[:32]
         return self.folder / f"{key}{SUFFIX}"
