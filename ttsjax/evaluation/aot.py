@@ -78,10 +78,11 @@ class StoredStep:
         self.folder = Path(folder) if folder is not None else None
         self._calls: dict = {}
         self._lock = threading.Lock()       # the loop and its tail-compile thread: one export per signature
+        self._device = jax.devices()[0]     # where every call's arguments are committed (__call__)
         self.stats = {"loaded": 0, "exported": 0}
 
     def __call__(self, *args):
-        args = jax.device_put(args, jax.devices()[0])     # committed, as the outputs it is fed next (docstring)
+        args = jax.device_put(args, self._device)     # committed, as the outputs it is fed next (docstring)
         if self.folder is None:
             return self.jitted(*args)
         leaves, tree = jax.tree.flatten(args)

@@ -302,7 +302,6 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
 
     stats["trace"] = trace = []                      # per decision: (batch size, live, dispatch to result s)
     state, log, sent, sent_shape = dispatch(eps, state, b, len(first))
-    warm: dict[int, concurrent.futures.Future] = {}
     pool = None
     try:
         while True:
@@ -396,7 +395,7 @@ def batch_slots(env: Environment, programs: Programs, step: Callable, episodes: 
                 for size in sizes[1:]:
                     args = (*programs.take((eps, state), np.arange(size)), slot_config[:size].copy(),
                             np.full(size, -1))
-                    warm[size] = pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
+                    pool.submit(lambda args=args: jax.block_until_ready(step(*args)))
             if len(finished) >= flush_every or (finished and not n_live):
                 chunk, finished = finished, []
                 tic = time.perf_counter()

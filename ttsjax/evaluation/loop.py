@@ -197,11 +197,12 @@ class Evaluator:
             return None, ""
         if not self.proposer.jax_native or self.config.depth_backend != "jax":
             return None, ""
-        if self._plain_settings() is None:
+        settings = self._plain_settings()
+        if settings is None:
             return None, ""
         return Path(folder) / "ttsjax-steps", aot.environment_salt(
             "Evaluator.step_batch", repr(self.config), repr(self.quad), type(self.proposer).__qualname__,
-            sorted(vars(self.proposer).items()))
+            list(settings))
 
     def default_params(self, par: int | None = None, ser: int | None = None) -> EvalParams:
         par = self.config.p_max if par is None else par

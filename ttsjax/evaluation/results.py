@@ -34,6 +34,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ttsjax.evaluation import metrics as M
+from ttsjax.evaluation.protocol import BATCHING
 from ttsjax.evaluation.run_folder import (  # noqa: F401 - part of this module's surface
     LOCK_NAME,
     RUN_FORMAT,
@@ -255,7 +256,7 @@ EVAL_BEFORE_FIELDS = {"streams": "legacy", "flight_chunk": 0}
 def batching_hint(stored: Mapping, diff: Sequence[str]) -> str:
     """What to pass to resume a run whose flight chunks or tail differ (their defaults changed on 2026-12-23)."""
     ev = stored.get("eval") if isinstance(stored.get("eval"), dict) else {}
-    flags = [f"--{k.replace('_', '-')} {ev[k]}" for k in ("flight_chunk", "tail") if f"eval.{k}" in diff and k in ev]
+    flags = [f"--{k.replace('_', '-')} {ev[k]}" for k in BATCHING if f"eval.{k}" in diff and k in ev]
     return f" (resume with {' '.join(flags)}: what it ran)" if flags else ""
 
 
