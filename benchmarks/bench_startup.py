@@ -43,7 +43,8 @@ with tempfile.TemporaryDirectory() as tmp:
 t4 = time.perf_counter()
 print(json.dumps({"import_s": t1 - t0, "episodes_s": t2 - t1, "evaluator_s": t3 - t2,
                   "first_decision_s": first[0] - t3, "process_to_first_decision_s": first[0] - t0,
-                  "rest_s": t4 - first[0], "episodes": len(eps)}))
+                  "rest_s": t4 - first[0], "episodes": len(eps),
+                  "protocol": getattr(args, "protocol", "legacy")}))   # before the protocols: the legacy rules
 """
 
 
@@ -70,7 +71,7 @@ def main():
         print(f"run {i}: " + ", ".join(f"{k} {v:.2f}" for k, v in runs[-1].items() if k.endswith("_s")), flush=True)
     warm = runs[1:] or runs
     median = {k: sorted(r[k] for r in warm)[len(warm) // 2] for k in runs[0] if k.endswith("_s")}
-    out = {"options": options, "runs": runs, "warm_median": median,
+    out = {"protocol": runs[0]["protocol"], "options": options, "runs": runs, "warm_median": median,
            "command": "python benchmarks/bench_startup.py " + " ".join(
                f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k != "out"),
            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
